@@ -1,0 +1,74 @@
+"""Camera rays from intrinsics and poses (handout §2.1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def get_rays(
+    H: int, W: int, intrinsics: torch.Tensor, c2w: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rays through every pixel of an H×W image.
+
+    intrinsics: [3, 3] K (fx, fy, cx, cy). c2w: [4, 4] (or [3, 4]) camera-to-world, OpenCV axes
+    (x right, y down, z forward). Pixel (u, v) = (column, row) at integer coordinates.
+    Returns ray_origins [H, W, 3] (all equal to the camera centre) and ray_directions [H, W, 3]
+    = R · ((u − cx)/fx, (v − cy)/fy, 1), not normalised.
+    """
+    dtype, device = c2w.dtype, c2w.device
+    K = intrinsics.to(dtype=dtype, device=device)
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=dtype, device=device),
+        torch.arange(W, dtype=dtype, device=device),
+        indexing="ij",
+    )
+    camera_dirs = torch.stack(
+        ((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)), dim=-1
+    )  # [H, W, 3]
+    rotation, centre = c2w[:3, :3], c2w[:3, 3]
+    ray_directions = camera_dirs @ rotation.T
+    ray_origins = centre.expand(H, W, 3)
+    return ray_origins, ray_directions
+
+
+def plot_all_poses(poses, intrinsics, H: int, W: int):
+    """A matplotlib 3D figure: one arrow per camera from its centre along the ray through (cx, cy).
+
+    poses: [N, 4, 4] camera-to-world; intrinsics: [3, 3]. Returns the Figure (caller saves it).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    poses_t = torch.as_tensor(np.asarray(poses), dtype=torch.float32)
+    K = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32)
+    origins, directions = [], []
+    for c2w in poses_t:
+        o, d = get_rays(H, W, K, c2w)
+        # the ray through the image centre (u0, v0) = (cx, cy): R · (0, 0, 1)
+        origins.append(o[0, 0])
+        directions.append(c2w[:3, :3] @ torch.tensor([0.0, 0.0, 1.0]))
+    origins = torch.stack(origins).numpy()
+    directions = torch.stack(directions).numpy()
+
+    fig = plt.figure(figsize=(7, 7))
+    ax = fig.add_subplot(projection="3d")
+    ax.quiver(
+        origins[:, 0], origins[:, 1], origins[:, 2],
+        directions[:, 0], directions[:, 1], directions[:, 2],
+        length=0.4, normalize=True, color="tab:blue", linewidth=0.8,
+    )
+    ax.scatter(origins[:, 0], origins[:, 1], origins[:, 2], s=6, color="tab:red")
+    ax.scatter([0], [0], [0], s=30, color="black", marker="x")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_zlabel("z")
+    ax.set_title(f"{len(origins)} camera poses (arrow: ray through the image centre)")
+    r = float(np.abs(origins).max()) * 1.1 or 1.0
+    ax.set_xlim(-r, r)
+    ax.set_ylim(-r, r)
+    ax.set_zlim(-r, r)
+    fig.tight_layout()
+    return fig
