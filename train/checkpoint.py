@@ -1,0 +1,95 @@
+"""checkpoint.pt: everything needed to rebuild a trained model without any other file.
+
+Layout (see DESIGN.md):
+    {"format": 1, "kind": "image" | "nerf", "model_config": {...}, "render_config": {...},
+     "state_dict": ..., "optimizer": ... | None, "iteration": n, "metrics": {...},
+     "producer": "nerf-onnx <version>"}
+
+render_config for scene kinds: near, far, n_samples, height, width, intrinsics [3][3],
+poses [N][4][4] (training cameras, camera-to-world OpenCV), background [3], scene_center [3],
+scene_radius, plus the preset name. For image kinds: image_size [H, W].
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import fields
+from pathlib import Path
+
+import torch
+
+from export.files import UserError, atomic_path
+from train import __version__
+from train.models import ImageMLP, ImageMLPConfig, NerfConfig, NerfMLP
+
+CHECKPOINT_FORMAT = 1
+
+# kind -> (config dataclass, module class). New scene models register here.
+MODEL_KINDS: dict[str, tuple[type, type]] = {
+    "image": (ImageMLPConfig, ImageMLP),
+    "nerf": (NerfConfig, NerfMLP),
+}
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    *,
+    kind: str,
+    model: torch.nn.Module,
+    render_config: dict,
+    iteration: int,
+    metrics: dict | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    extra: dict | None = None,
+) -> None:
+    """Write atomically: a crash mid-save never leaves a truncated checkpoint behind."""
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"unknown model kind {kind!r}")
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "kind": kind,
+        "model_config": model.config.to_dict(),
+        "render_config": render_config,
+        "state_dict": model.state_dict(),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "iteration": int(iteration),
+        "metrics": metrics or {},
+        "producer": f"nerf-onnx {__version__}",
+        **(extra or {}),
+    }
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Read and validate a checkpoint; UserError (naming the file) if it is not one of ours."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many types for corrupt files
+        reason = str(error).splitlines()[0][:120] if str(error) else type(error).__name__
+        raise UserError(f"{path}: not a readable checkpoint ({reason})") from None
+    if not isinstance(payload, dict) or "kind" not in payload or "state_dict" not in payload:
+        raise UserError(f"{path}: not a nerf-onnx checkpoint (no 'kind'/'state_dict')")
+    if payload["kind"] not in MODEL_KINDS:
+        known = ", ".join(sorted(MODEL_KINDS))
+        raise UserError(f"{path}: unknown model kind {payload['kind']!r} (known: {known})")
+    return payload
+
+
+def build_model(payload: dict, path: str | os.PathLike = "checkpoint") -> torch.nn.Module:
+    """Rebuild the module from a loaded checkpoint's config and load its weights (eval mode)."""
+    config_cls, model_cls = MODEL_KINDS[payload["kind"]]
+    names = {f.name for f in fields(config_cls)}
+    raw = payload.get("model_config") or {}
+    unknown = set(raw) - names
+    if unknown:
+        raise UserError(f"{path}: model_config has unknown fields {sorted(unknown)}")
+    model = model_cls(config_cls(**raw))
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as error:
+        raise UserError(f"{path}: weights do not match the model config ({str(error)[:100]})") from None
+    return model.eval()
