@@ -6,6 +6,7 @@ Lives in `export/` because it is the package both sides already depend on (the v
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import functools
 import os
@@ -74,3 +75,10 @@ def cli_entry(main: Callable[..., int | None]) -> Callable[..., int]:
             return 130
 
     return wrapper
+
+
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (naming the option) and exit code 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")

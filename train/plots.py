@@ -1,0 +1,62 @@
+"""Figures people look at instead of reading numbers. All writes are atomic."""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from export.files import atomic_path  # noqa: E402
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_psnr_curves(
+    curves: dict[str, Sequence[tuple[float, float]]], path, title: str = "PSNR",
+    xlabel: str = "iteration",
+) -> None:
+    """One line per label: curves = {label: [(x, psnr), ...]}."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, curve in curves.items():
+        if len(curve):
+            xs, ys = zip(*curve)
+            ax.plot(xs, ys, label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("PSNR (dB)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if len(curves) > 1 or any(curves):
+        ax.legend()
+    save_figure(fig, path)
+
+
+def side_by_side(panels: Sequence[tuple[str, np.ndarray]], path, curves=None) -> None:
+    """A row of images with titles; optionally a last panel with PSNR curves {label: curve}."""
+    n = len(panels) + (1 if curves else 0)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4), squeeze=False)
+    for ax, (title, image) in zip(axes[0], panels):
+        ax.imshow(np.clip(image, 0, 1), cmap="gray" if image.ndim == 2 else None)
+        ax.set_title(title, fontsize=10)
+        ax.axis("off")
+    if curves:
+        ax = axes[0][-1]
+        for label, curve in curves.items():
+            if len(curve):
+                xs, ys = zip(*curve)
+                ax.plot(xs, ys, label=label)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("PSNR (dB)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_box_aspect(1)
+    fig.tight_layout()
+    save_figure(fig, path)
