@@ -1,0 +1,221 @@
+"""Volume rendering on the GPU: a compute shader (shaders/composite.comp) that computes exactly
+what train.rendering.volumetric_rendering computes, one invocation per ray.
+
+Stages are separate methods so each can be timed: `upload` (numpy -> SSBOs), `dispatch` (run the
+shader), `read` (SSBO -> numpy). `composite` chains them; `composite_to_texture` writes into
+textures for display without a read-back. Buffers are kept and grown, never re-created per frame.
+Batches larger than the driver's largest shader-storage block (128 MiB on llvmpipe) are split.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from viewer.gl import load_shader_source
+
+LOCAL_SIZE_X = 64
+LAST_DELTA = 1e9  # must equal train.rendering.LAST_DELTA (checked by the parity tests)
+RAY_OUT_FLOATS = 5  # r, g, b, depth, opacity
+FLOAT_BYTES = 4
+_BINDINGS = {"rgb": 0, "sigma": 1, "depths": 2, "out": 3}
+
+
+@dataclass(frozen=True)
+class Batch:
+    """What `upload` put on the GPU: the shape `dispatch` and `read` work on."""
+
+    n_rays: int
+    n_samples: int
+    per_ray_depths: bool
+
+
+class Compositor:
+    """GPU compositor bound to a moderngl context (GL >= 4.3).
+
+    All arrays are float32. rgb: [n_rays, N, 3] sample colours; sigma: [n_rays, N] raw density
+    (ReLU is applied here); depths: [N] shared by every ray or [n_rays, N], increasing along a ray.
+    """
+
+    def __init__(self, ctx, local_size_x: int = LOCAL_SIZE_X):
+        self.ctx = ctx
+        self.local_size_x = int(local_size_x)
+        self._programs = {
+            images: ctx.compute_shader(load_shader_source("composite.comp", {
+                "LOCAL_SIZE_X": self.local_size_x,
+                "LAST_DELTA": LAST_DELTA,
+                "OUTPUT_IMAGES": images,
+            }))
+            for images in (False, True)
+        }
+        self._buffers: dict[str, object] = {}
+        self._dummy_depth = None
+        self.max_block_bytes = int(ctx.info["GL_MAX_SHADER_STORAGE_BLOCK_SIZE"])
+        self.max_groups = tuple(int(n) for n in ctx.info["GL_MAX_COMPUTE_WORK_GROUP_COUNT"][:2])
+
+    # --- sizes -------------------------------------------------------------------------------
+    def max_rays_per_batch(self, n_samples: int) -> int:
+        """Most rays one upload can hold: the largest block per ray, rgb (N · 3 floats) or the
+        output (5 floats), must fit in one shader-storage block."""
+        floats_per_ray = max(n_samples * 3, RAY_OUT_FLOATS)
+        return max(1, self.max_block_bytes // (floats_per_ray * FLOAT_BYTES))
+
+    def _buffer(self, name: str, nbytes: int):
+        """The reusable SSBO `name`, grown (to the next power of two, capped at the block limit)
+        when it is smaller than nbytes."""
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.size < nbytes:
+            if buffer is not None:
+                buffer.release()
+            size = max(nbytes, min(1 << max(nbytes - 1, 1).bit_length(), self.max_block_bytes))
+            buffer = self._buffers[name] = self.ctx.buffer(reserve=size)
+        return buffer
+
+    # --- stages ------------------------------------------------------------------------------
+    @staticmethod
+    def _check(rgb, sigma, depths) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rgb, sigma, depths = (np.ascontiguousarray(a, dtype=np.float32) for a in (rgb, sigma, depths))
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"rgb must be [n_rays, n_samples, 3], got {list(rgb.shape)}")
+        n_rays, n_samples = rgb.shape[:2]
+        if n_samples < 1:
+            raise ValueError("need at least one sample per ray")
+        if sigma.shape != (n_rays, n_samples):
+            raise ValueError(f"sigma must be [n_rays, n_samples] = {[n_rays, n_samples]}, "
+                             f"got {list(sigma.shape)}")
+        if depths.shape not in ((n_samples,), (n_rays, n_samples)):
+            raise ValueError(f"depths must be [n_samples] or [n_rays, n_samples] for "
+                             f"{[n_rays, n_samples]}, got {list(depths.shape)}")
+        return rgb, sigma, depths
+
+    def upload(self, rgb, sigma, depths) -> Batch:
+        """Write one batch (at most max_rays_per_batch(N) rays) into the input buffers."""
+        rgb, sigma, depths = self._check(rgb, sigma, depths)
+        n_rays, n_samples = sigma.shape
+        if n_rays > self.max_rays_per_batch(n_samples):
+            raise ValueError(f"{n_rays} rays × {n_samples} samples exceed one shader-storage "
+                             f"block; upload at most {self.max_rays_per_batch(n_samples)} rays "
+                             f"(composite() splits automatically)")
+        for name, array in (("rgb", rgb), ("sigma", sigma), ("depths", depths)):
+            if array.nbytes:
+                self._buffer(name, array.nbytes).write(array)
+        return Batch(n_rays, n_samples, depths.ndim == 2)
+
+    def _groups(self, n_rays: int) -> tuple[int, int]:
+        groups = -(-n_rays // self.local_size_x)
+        groups_x = min(groups, self.max_groups[0])
+        return groups_x, -(-groups // groups_x)
+
+    def dispatch(self, batch: Batch, color_texture=None, depth_texture=None,
+                 first_pixel: int = 0, sync: bool = False) -> None:
+        """Run the shader on the uploaded batch.
+
+        Without textures, results go to the output SSBO (fetch them with `read`). With
+        color_texture (RGBA32F: r, g, b, opacity) and optionally depth_texture (R32F), ray r
+        is stored at pixel first_pixel + r, row-major, texture row 0 = image row 0.
+        sync: wait for the GPU (for timing); a memory barrier is issued either way.
+        """
+        if batch.n_rays == 0:
+            return
+        images = color_texture is not None
+        program = self._programs[images]
+        program["n_rays"].value = batch.n_rays
+        program["n_samples"].value = batch.n_samples
+        program["per_ray_depths"].value = batch.per_ray_depths
+        self._buffers["rgb"].bind_to_storage_buffer(_BINDINGS["rgb"])
+        self._buffers["sigma"].bind_to_storage_buffer(_BINDINGS["sigma"])
+        self._buffers["depths"].bind_to_storage_buffer(_BINDINGS["depths"])
+        if images:
+            self._check_textures(color_texture, depth_texture, first_pixel + batch.n_rays)
+            if depth_texture is None:
+                depth_texture = self._dummy_depth_texture()  # stores outside it are discarded
+            program["first_pixel"].value = first_pixel
+            color_texture.bind_to_image(0, read=False, write=True)
+            depth_texture.bind_to_image(1, read=False, write=True)
+        else:
+            out = self._buffer("out", batch.n_rays * RAY_OUT_FLOATS * FLOAT_BYTES)
+            out.bind_to_storage_buffer(_BINDINGS["out"])
+        program.run(*self._groups(batch.n_rays))
+        self.ctx.memory_barrier()
+        if sync:
+            self.ctx.finish()
+
+    def read(self, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Results of the last SSBO dispatch: image [n_rays, 3], depth [n_rays], opacity [n_rays]."""
+        if batch.n_rays == 0:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32)
+        nbytes = batch.n_rays * RAY_OUT_FLOATS * FLOAT_BYTES
+        rays = np.frombuffer(self._buffers["out"].read(size=nbytes), dtype=np.float32)
+        rays = rays.reshape(batch.n_rays, RAY_OUT_FLOATS)
+        return rays[:, :3].copy(), rays[:, 3].copy(), rays[:, 4].copy()
+
+    # --- whole calls -------------------------------------------------------------------------
+    def _batches(self, rgb, sigma, depths):
+        rgb, sigma, depths = self._check(rgb, sigma, depths)
+        n_rays, n_samples = sigma.shape
+        step = self.max_rays_per_batch(n_samples)
+        for start in range(0, max(n_rays, 1), step):
+            stop = min(start + step, n_rays)
+            ray_depths = depths[start:stop] if depths.ndim == 2 else depths
+            yield start, rgb[start:stop], sigma[start:stop], ray_depths
+
+    def composite(self, rgb, sigma, depths) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Composite every ray: returns image [n_rays, 3], depth [n_rays], opacity [n_rays],
+        float32, equal to volumetric_rendering's rgb, depth, opacity."""
+        parts = []
+        for _, *arrays in self._batches(rgb, sigma, depths):
+            batch = self.upload(*arrays)
+            self.dispatch(batch)
+            parts.append(self.read(batch))
+        if len(parts) == 1:
+            return parts[0]
+        return tuple(np.concatenate(column) for column in zip(*parts))
+
+    def composite_to_texture(self, rgb, sigma, depths, color_texture, depth_texture=None,
+                             first_pixel: int = 0) -> None:
+        """Composite into textures, no read-back: color_texture RGBA32F gets (r, g, b, opacity),
+        depth_texture R32F (optional) the depth; ray r lands on pixel first_pixel + r
+        (row-major from the top-left), so an image can be filled chunk by chunk."""
+        for start, *arrays in self._batches(rgb, sigma, depths):
+            batch = self.upload(*arrays)
+            self.dispatch(batch, color_texture, depth_texture, first_pixel + start)
+
+    def make_textures(self, width: int, height: int):
+        """(color RGBA32F, depth R32F) textures of one frame, nearest filtering."""
+        color = self.ctx.texture((width, height), 4, dtype="f4")
+        depth = self.ctx.texture((width, height), 1, dtype="f4")
+        for texture in (color, depth):
+            texture.filter = (self.ctx.NEAREST, self.ctx.NEAREST)
+        return color, depth
+
+    # --- helpers -----------------------------------------------------------------------------
+    @staticmethod
+    def _check_textures(color_texture, depth_texture, end_pixel: int) -> None:
+        if color_texture.components != 4 or color_texture.dtype != "f4":
+            raise ValueError("color_texture must be RGBA32F (4 components, dtype 'f4')")
+        width, height = color_texture.size
+        if end_pixel > width * height:
+            raise ValueError(f"pixels up to {end_pixel} do not fit a {width}×{height} texture")
+        if depth_texture is not None:
+            if depth_texture.components != 1 or depth_texture.dtype != "f4":
+                raise ValueError("depth_texture must be R32F (1 component, dtype 'f4')")
+            if depth_texture.size != color_texture.size:
+                raise ValueError(f"depth_texture is {depth_texture.size}, color_texture "
+                                 f"{color_texture.size}")
+
+    def _dummy_depth_texture(self):
+        if self._dummy_depth is None:
+            self._dummy_depth = self.ctx.texture((1, 1), 1, dtype="f4")
+        return self._dummy_depth
+
+    def release(self) -> None:
+        """Free the GL objects (the context stays)."""
+        for buffer in self._buffers.values():
+            buffer.release()
+        self._buffers.clear()
+        for program in self._programs.values():
+            program.release()
+        if self._dummy_depth is not None:
+            self._dummy_depth.release()
+            self._dummy_depth = None
