@@ -136,6 +136,136 @@ def _run_image(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- scene
+
+
+def _add_scene_parser(sub) -> None:
+    from train.presets import PRESETS
+
+    p = sub.add_parser(
+        "scene", help="train a NeRF on a scene (handout part 2)",
+        description="Train a NeRF. DATA is a course-format .npz, a tiny_nerf .npz, a Blender "
+        "folder (transforms_train.json + PNGs) or 'procedural' (the built-in scene). Writes "
+        "checkpoint.pt, psnr.png, test_view.png and metrics.json to --out.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("data", help="scene .npz, Blender folder, or 'procedural'")
+    p.add_argument("--preset", default="course", choices=sorted(PRESETS),
+                   help="training recipe; options below override its fields")
+    p.add_argument("--iterations", type=_positive_int("--iterations"))
+    p.add_argument("--lr", type=float)
+    p.add_argument("--samples", type=_positive_int("--samples"), help="samples per ray")
+    p.add_argument("--near", type=float)
+    p.add_argument("--far", type=float)
+    p.add_argument("--rays-per-batch", type=_positive_int("--rays-per-batch"),
+                   help="random rays across all images per step (default: one whole image)")
+    p.add_argument("--eval-every", type=_positive_int("--eval-every"))
+    p.add_argument("--precision", choices=("fp32", "bf16"))
+    p.add_argument("--chunk", type=_positive_int("--chunk"), help="samples per network call")
+    p.add_argument("--width", type=_positive_int("--width"), help="MLP width (handout: 256)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--perturb", action=argparse.BooleanOptionalAction, default=None,
+                   help="jitter samples inside their bins while training")
+    p.add_argument("--holdout", type=_int_list("--holdout"), metavar="I,J,...",
+                   help="held-out test views (default: 5 spread views)")
+    p.add_argument("--size", type=_positive_int("--size"), help="load images at this width")
+    p.add_argument("--background", default="black", choices=("black", "white"),
+                   help="composite RGBA inputs over this colour")
+    p.add_argument("--scale", type=float, help="scale camera translations (Blender: 1/3)")
+    p.add_argument("--time-budget", type=float, metavar="SECONDS",
+                   help="stop after this much wall time (evaluation included)")
+    p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pt")
+    p.add_argument("--plot-poses", action="store_true", help="also write poses.png")
+    p.add_argument("--out", type=Path, default=Path("runs/scene"))
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_run_scene)
+
+
+def _run_scene(args) -> int:
+    import dataclasses as dc
+
+    from train.data import load_scene
+    from train.fit_scene import train_scene, write_scene_outputs
+    from train.presets import get_preset
+
+    preset = get_preset(args.preset)
+    model = dc.replace(preset.model, width=args.width) if args.width else preset.model
+    preset = preset.replace(
+        iterations=args.iterations, lr=args.lr, n_samples=args.samples, near=args.near,
+        far=args.far, rays_per_batch=args.rays_per_batch, eval_every=args.eval_every,
+        precision=args.precision, chunk=args.chunk, seed=args.seed, perturb=args.perturb,
+        model=model,
+    )
+    preset.validate()
+    if args.time_budget is not None and not args.time_budget > 0:
+        raise UserError(f"--time-budget must be > 0 seconds, got {args.time_budget}")
+    device = _resolve_device(args.device)
+    scene = load_scene(args.data, size=args.size, background=args.background, scale=args.scale)
+    resume = None
+    if args.resume:
+        resume = args.out / "checkpoint.pt"
+        if not resume.is_file():
+            raise UserError(f"--resume: {resume} does not exist")
+    out = ensure_dir(args.out)
+    print(f"{scene.name}: {scene.n_views} views at {scene.W}×{scene.H}, preset {preset.name}, "
+          f"{preset.iterations} iterations, {preset.n_samples} samples, {preset.precision} "
+          f"on {device}")
+    result = train_scene(scene, preset, out_dir=out, holdout=args.holdout, device=device,
+                         resume=resume, time_budget=args.time_budget, progress=not args.quiet)
+    write_scene_outputs(result, scene, args.holdout, out, plot_poses=args.plot_poses)
+    views = ", ".join(f"{p:.2f}" for p in result.per_view)
+    print(f"held-out PSNR {result.test_psnr:.2f} dB (views: {views}) after {result.iteration} "
+          f"iterations, {result.seconds:.0f} s -> {out}")
+    return 0
+
+
+def _add_render_parser(sub) -> None:
+    p = sub.add_parser(
+        "render", help="render poses with a trained checkpoint (torch reference)",
+        description="Render every pose of a course-format .npz with torch one_forward_pass; "
+        "saves float32 images, depth and opacity. Prints PSNR per view when FILE has images.",
+    )
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--poses", type=Path, required=True, help="course-format .npz (poses)")
+    p.add_argument("--out", type=Path, required=True, help="output .npz")
+    p.add_argument("--chunk", type=_positive_int("--chunk"), default=2**15)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_run_render)
+
+
+def _run_render(args) -> int:
+    from train.render import render_poses_file
+
+    render_poses_file(args.checkpoint, args.poses, args.out, chunk=args.chunk,
+                      device=_resolve_device(args.device), progress=not args.quiet)
+    return 0
+
+
+def _add_make_scene_parser(sub) -> None:
+    p = sub.add_parser(
+        "make-scene", help="write the built-in procedural scene as a course-format .npz",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("out", type=Path)
+    p.add_argument("--size", type=_positive_int("--size"), default=100)
+    p.add_argument("--views", type=_positive_int("--views"), default=100)
+    p.set_defaults(run=_run_make_scene)
+
+
+def _run_make_scene(args) -> int:
+    from train.data import save_course_npz
+    from train.procedural import make_procedural_scene
+
+    if args.out.suffix != ".npz":
+        raise UserError(f"{args.out}: output must end in .npz")
+    scene = make_procedural_scene(size=args.size, views=args.views)
+    save_course_npz(scene, args.out)
+    print(f"wrote {args.out}: {scene.n_views} views at {scene.W}×{scene.H}")
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 
 
@@ -146,13 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_image_parser(sub)
-    for hook in _EXTRA_COMMANDS:
-        hook(sub)
+    _add_scene_parser(sub)
+    _add_render_parser(sub)
+    _add_make_scene_parser(sub)
     return parser
-
-
-# later stages register their sub-commands here (scene, render, make-scene)
-_EXTRA_COMMANDS: list = []
 
 
 @cli_entry

@@ -1,0 +1,256 @@
+"""Fitting a 3D scene (handout §2.6): the training loop, held-out evaluation and outputs."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from export.files import UserError
+from train.checkpoint import build_model, load_checkpoint, save_checkpoint
+from train.data import Scene, split_views
+from train.encoding import positional_encoding
+from train.metrics import psnr
+from train.models import NerfMLP
+from train.presets import ScenePreset
+from train.rays import get_rays
+from train.rendering import RenderResult, one_forward_pass, volumetric_rendering
+from train.sampling import stratified_sampling
+
+
+@dataclass
+class SceneFitResult:
+    model: torch.nn.Module
+    test_psnr: float  # mean PSNR over held-out views
+    per_view: list[float]
+    curve: list[tuple[int, float]] = field(default_factory=list)  # (iteration, mean test PSNR)
+    time_curve: list[tuple[float, float]] = field(default_factory=list)  # (seconds, PSNR)
+    seconds: float = 0.0  # wall time of training, evaluation included
+    iteration: int = 0
+    test_renders: list[RenderResult] = field(default_factory=list)
+
+
+def autocast(precision: str, device: torch.device):
+    if precision == "bf16":
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def render_config_for(scene: Scene, preset: ScenePreset, train_idx, test_idx) -> dict:
+    """What a checkpoint (and later the ONNX metadata) needs to render this scene again."""
+    center, radius = scene.scene_bounds()
+    return {
+        "preset": preset.name,
+        "near": float(preset.near if preset.near is not None else scene.near),
+        "far": float(preset.far if preset.far is not None else scene.far),
+        "n_samples": int(preset.n_samples),
+        "height": scene.H,
+        "width": scene.W,
+        "intrinsics": np.asarray(scene.intrinsics, dtype=np.float64).tolist(),
+        "poses": np.asarray(scene.poses[train_idx], dtype=np.float64).tolist(),
+        "test_poses": np.asarray(scene.poses[test_idx], dtype=np.float64).tolist(),
+        "holdout": [int(i) for i in test_idx],
+        "background": [float(c) for c in scene.background],
+        "scene_center": [float(c) for c in center],
+        "scene_radius": float(radius),
+        "scene": scene.name,
+        "train_config": {k: v for k, v in asdict(preset).items() if k != "model"},
+    }
+
+
+@torch.no_grad()
+def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15,
+                device="cpu") -> RenderResult:
+    """Render one view with the torch reference `one_forward_pass` (fp32, no grad)."""
+    model.eval()
+    return one_forward_pass(
+        H, W, torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32, device=device),
+        torch.as_tensor(np.asarray(pose), dtype=torch.float32, device=device),
+        near, far, n_samples, model, chunksize=chunk,
+    )
+
+
+def evaluate(model, scene: Scene, test_idx, near, far, n_samples, chunk, device):
+    """Mean and per-view PSNR of the held-out views, plus their renders."""
+    renders, scores = [], []
+    for i in test_idx:
+        render = render_view(model, scene.poses[i], scene.intrinsics, scene.H, scene.W,
+                             near, far, n_samples, chunk, device)
+        target = torch.as_tensor(scene.images[i], device=device)
+        scores.append(psnr(torch.mean((render.rgb - target) ** 2)))
+        renders.append(render)
+    return float(np.mean(scores)), scores, renders
+
+
+def _ray_batch_step(model, preset, images, origins, directions, near, far, generator, device):
+    """One optimisation step on `rays_per_batch` random rays drawn across all training images.
+
+    images, origins, directions: [n_rays_total, 3] flattened over the training set.
+    """
+    index = torch.randint(0, images.shape[0], (preset.rays_per_batch,), generator=generator)
+    index = index.to(device)
+    o, d, target = origins[index], directions[index], images[index]
+    points, depths = stratified_sampling(o, d, near, far, preset.n_samples,
+                                         perturb=preset.perturb)
+    unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+    unit = unit.unsqueeze(-2).expand_as(points)
+    cfg = model.config
+    with autocast(preset.precision, device):
+        rgb, sigma = model(positional_encoding(points.reshape(-1, 3), cfg.pos_frequencies),
+                           positional_encoding(unit.reshape(-1, 3), cfg.dir_frequencies))
+    rgb = rgb.float().reshape(*points.shape)
+    sigma = sigma.float().reshape(*depths.shape)
+    return volumetric_rendering(rgb, sigma, depths).rgb, target
+
+
+def train_scene(
+    scene: Scene,
+    preset: ScenePreset,
+    out_dir: str | Path | None = None,
+    holdout=None,
+    device: str = "cpu",
+    resume: str | Path | None = None,
+    time_budget: float | None = None,
+    progress: bool = True,
+) -> SceneFitResult:
+    """Train a NeRF on `scene` with `preset`; writes checkpoint.pt at every evaluation.
+
+    time_budget: stop after this many seconds of wall time (evaluation included), then
+    evaluate once more. resume: a checkpoint.pt of an earlier run to continue from.
+    """
+    preset.validate()
+    device = torch.device(device)
+    torch.manual_seed(preset.seed)
+    generator = torch.Generator().manual_seed(preset.seed)
+    train_idx, test_idx = split_views(scene.n_views, holdout)
+    near = float(preset.near if preset.near is not None else scene.near)
+    far = float(preset.far if preset.far is not None else scene.far)
+    if not 0 <= near < far:
+        raise UserError(f"{scene.name}: need 0 <= near < far, got near={near}, far={far}")
+    render_config = render_config_for(scene, preset, train_idx, test_idx)
+
+    model: torch.nn.Module = NerfMLP(preset.model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
+    start_iteration, curve, time_curve, elapsed_before = 0, [], [], 0.0
+    if resume is not None:
+        payload = load_checkpoint(resume)
+        model = build_model(payload, resume).train()
+        optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
+        if payload.get("optimizer"):
+            optimizer.load_state_dict(payload["optimizer"])
+        start_iteration = int(payload["iteration"])
+        curve = [tuple(c) for c in payload["metrics"].get("curve", [])]
+        time_curve = [tuple(c) for c in payload["metrics"].get("time_curve", [])]
+        elapsed_before = float(payload["metrics"].get("seconds", 0.0))
+    model.to(device).train()
+
+    images = torch.as_tensor(scene.images[train_idx], device=device)  # [n_train, H, W, 3]
+    K = torch.as_tensor(scene.intrinsics, dtype=torch.float32, device=device)
+    poses = torch.as_tensor(scene.poses[train_idx], dtype=torch.float32, device=device)
+    if preset.rays_per_batch is not None:
+        rays = [get_rays(scene.H, scene.W, K, pose) for pose in poses]
+        all_origins = torch.stack([o for o, _ in rays]).reshape(-1, 3)
+        all_dirs = torch.stack([d for _, d in rays]).reshape(-1, 3)
+        all_rgb = images.reshape(-1, 3)
+
+    def save(iteration, metrics):
+        if out_dir is not None:
+            save_checkpoint(Path(out_dir) / "checkpoint.pt", kind="nerf", model=model,
+                            render_config=render_config, iteration=iteration, metrics=metrics,
+                            optimizer=optimizer)
+
+    def metrics_now(iteration, mean, per_view, seconds):
+        return {"test_psnr": mean, "per_view": per_view, "iterations": iteration,
+                "seconds": seconds, "curve": [list(c) for c in curve],
+                "time_curve": [list(c) for c in time_curve]}
+
+    start = time.perf_counter()
+    bar = tqdm(range(start_iteration + 1, preset.iterations + 1), desc=f"nerf {preset.name}",
+               unit="it", disable=not progress, dynamic_ncols=True,
+               initial=start_iteration, total=preset.iterations)
+    mean, per_view, renders, iteration = float("nan"), [], [], start_iteration
+    for iteration in bar:
+        if preset.rays_per_batch is None:  # the handout: one whole random image
+            pick = int(torch.randint(0, len(train_idx), (1,), generator=generator))
+            with autocast(preset.precision, device):
+                result = one_forward_pass(scene.H, scene.W, K, poses[pick], near, far,
+                                          preset.n_samples, model, chunksize=preset.chunk,
+                                          perturb=preset.perturb)
+            prediction, target = result.rgb.float(), images[pick]
+        else:
+            prediction, target = _ray_batch_step(model, preset, all_rgb, all_origins, all_dirs,
+                                                 near, far, generator, device)
+        loss = torch.nn.functional.mse_loss(prediction, target)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+        elapsed = elapsed_before + time.perf_counter() - start
+        out_of_time = time_budget is not None and elapsed >= time_budget
+        if iteration % preset.eval_every == 0 or iteration == preset.iterations or out_of_time:
+            mean, per_view, renders = evaluate(model, scene, test_idx, near, far,
+                                               preset.n_samples, preset.chunk, device)
+            model.train()
+            elapsed = elapsed_before + time.perf_counter() - start
+            curve.append((iteration, mean))
+            time_curve.append((elapsed, mean))
+            save(iteration, metrics_now(iteration, mean, per_view, elapsed))
+        bar.set_postfix(loss=f"{loss.item():.4f}", test=f"{mean:.2f} dB", refresh=False)
+        if out_of_time:
+            break
+    bar.close()
+    seconds = elapsed_before + time.perf_counter() - start
+    if not renders:  # resumed at the end already: evaluate once for the report
+        mean, per_view, renders = evaluate(model, scene, test_idx, near, far,
+                                           preset.n_samples, preset.chunk, device)
+    model.eval()
+    return SceneFitResult(model=model.cpu(), test_psnr=mean, per_view=per_view, curve=curve,
+                          time_curve=time_curve, seconds=seconds, iteration=iteration,
+                          test_renders=[_cpu(r) for r in renders])
+
+
+def _cpu(render: RenderResult) -> RenderResult:
+    return RenderResult(**{k: v.detach().cpu() for k, v in render.__dict__.items()})
+
+
+def write_scene_outputs(result: SceneFitResult, scene: Scene, holdout, out_dir,
+                        plot_poses: bool = False) -> dict:
+    """psnr.png, test_view.png, metrics.json (+ poses.png); checkpoint.pt is already written."""
+    from train.io import write_json
+    from train.plots import plot_psnr_curves, save_figure, side_by_side
+    from train.rays import plot_all_poses
+
+    out_dir = Path(out_dir)
+    _, test_idx = split_views(scene.n_views, holdout)
+    plot_psnr_curves({"held-out mean": result.curve}, out_dir / "psnr.png",
+                     title=f"Held-out PSNR ({len(test_idx)} views)")
+    first = result.test_renders[0]
+    side_by_side([
+        (f"render (view {int(test_idx[0])}): {result.per_view[0]:.2f} dB", first.rgb.numpy()),
+        ("original", scene.images[test_idx[0]]),
+        ("depth", _normalise(first.depth.numpy())),
+        ("opacity", first.opacity.numpy()),
+    ], out_dir / "test_view.png")
+    if plot_poses:
+        save_figure(plot_all_poses(scene.poses, scene.intrinsics, scene.H, scene.W),
+                    out_dir / "poses.png")
+    metrics = {"test_psnr": result.test_psnr, "per_view": result.per_view,
+               "iterations": result.iteration, "seconds": result.seconds,
+               "curve": [list(c) for c in result.curve],
+               "time_curve": [list(c) for c in result.time_curve],
+               "holdout": [int(i) for i in test_idx]}
+    write_json(out_dir / "metrics.json", metrics)
+    return metrics
+
+
+def _normalise(depth: np.ndarray) -> np.ndarray:
+    positive = depth[depth > 0]
+    if positive.size == 0:
+        return depth
+    low, high = float(positive.min()), float(positive.max())
+    return np.clip((depth - low) / max(high - low, 1e-8), 0, 1) * (depth > 0)

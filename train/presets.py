@@ -1,0 +1,68 @@
+"""Named training presets for `nerf-train scene`: one dataclass, every field documented."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from train.models import NerfConfig
+
+
+@dataclass
+class ScenePreset:
+    name: str = "course"
+    model: NerfConfig = field(default_factory=NerfConfig)
+    """The network (the handout's Figure 4 MLP by default)."""
+    iterations: int = 3000
+    lr: float = 5e-4
+    n_samples: int = 64
+    """Samples per ray, stratified between near and far."""
+    near: float | None = None
+    """Near bound; None = the scene's (0.667 for the course data)."""
+    far: float | None = None
+    """Far bound; None = the scene's (2.0 for the course data)."""
+    rays_per_batch: int | None = None
+    """None = one whole random training image per iteration (the handout); otherwise a batch
+    of this many random rays drawn across all training images."""
+    perturb: bool = False
+    """Jitter each sample inside its bin while training (evaluation is always unjittered)."""
+    eval_every: int = 25
+    """Evaluate on the held-out views every this many iterations."""
+    precision: str = "fp32"
+    """fp32, or bf16 autocast for the network's matmuls (AMX on this CPU)."""
+    chunk: int = 2**15
+    """Samples per network call (memory bound, not a quality knob)."""
+    seed: int = 0
+
+    def validate(self) -> None:
+        checks = {
+            "--iterations": self.iterations >= 1,
+            "--lr": self.lr > 0,
+            "--samples": self.n_samples >= 1,
+            "--eval-every": self.eval_every >= 1,
+            "--chunk": self.chunk >= 1,
+            "--rays-per-batch": self.rays_per_batch is None or self.rays_per_batch >= 1,
+        }
+        for option, ok in checks.items():
+            if not ok:
+                raise ValueError(f"{option}: impossible value for preset {self.name!r}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"--precision must be fp32 or bf16, got {self.precision!r}")
+        if self.near is not None and self.far is not None and not 0 <= self.near < self.far:
+            raise ValueError(f"--near/--far: need 0 <= near < far, got {self.near}, {self.far}")
+
+    def replace(self, **changes) -> "ScenePreset":
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+PRESETS: dict[str, ScenePreset] = {
+    # The handout verbatim: Lx=10, Ld=4, lr 5e-4, 3000 iterations, 64 samples, near 0.667,
+    # far 2, one random whole training image per iteration, evaluation every 25 iterations.
+    "course": ScenePreset(name="course"),
+}
+
+
+def get_preset(name: str) -> ScenePreset:
+    if name not in PRESETS:
+        raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {name!r}")
+    return dataclasses.replace(PRESETS[name])
