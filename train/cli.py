@@ -185,7 +185,7 @@ def _add_scene_parser(sub) -> None:
 def _run_scene(args) -> int:
     import dataclasses as dc
 
-    from train.data import load_scene
+    from train.data import load_scene, split_views
     from train.fit_scene import train_scene, write_scene_outputs
     from train.presets import get_preset
 
@@ -202,6 +202,7 @@ def _run_scene(args) -> int:
         raise UserError(f"--time-budget must be > 0 seconds, got {args.time_budget}")
     device = _resolve_device(args.device)
     scene = load_scene(args.data, size=args.size, background=args.background, scale=args.scale)
+    split_views(scene.n_views, args.holdout)  # validate --holdout before writing anything
     resume = None
     if args.resume:
         resume = args.out / "checkpoint.pt"

@@ -170,6 +170,12 @@ def train_scene(
                 "time_curve": [list(c) for c in time_curve]}
 
     start = time.perf_counter()
+    if resume is None:  # the curve starts at the untrained model, so progress is visible
+        mean0, _, _ = evaluate(model, scene, test_idx, near, far, preset.n_samples,
+                               preset.chunk, device)
+        model.train()
+        curve.append((0, mean0))
+        time_curve.append((time.perf_counter() - start, mean0))
     bar = tqdm(range(start_iteration + 1, preset.iterations + 1), desc=f"nerf {preset.name}",
                unit="it", disable=not progress, dynamic_ncols=True,
                initial=start_iteration, total=preset.iterations)
