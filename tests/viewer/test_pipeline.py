@@ -1,0 +1,206 @@
+"""viewer.pipeline: the shared render path (numpy rays -> infer per block -> GLSL compositing)
+against torch `one_forward_pass` on an analytic field, plus its stages and helpers.
+
+No ONNX here: `infer` is a plain function, which is the point of the design (a numpy field and
+its torch twin stand in for the network; tests/viewer/test_headless.py runs a real export)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from train.procedural import orbit_pose, procedural_intrinsics, procedural_poses
+from train.rendering import one_forward_pass
+from viewer.camera import OrbitCamera
+from viewer.pipeline import (Frame, GpuStage, ScenePipeline, StageTimes, depth_image,
+                             orbit_camera, render_frame, to_uint8, up_vector, view_intrinsics)
+from viewer.rays import scale_intrinsics
+
+ATOL = 1e-5  # the field is smooth (no encoding), so numpy and torch agree to float32 rounding
+
+CENTRE = np.array([0.15, -0.1, 0.05], np.float32)
+RADIUS, DENSITY = 0.35, 30.0
+COLOUR_WEIGHTS = np.array([[1.5, -0.5, 0.3], [0.2, 1.1, -0.9], [-0.7, 0.4, 1.3]], np.float32)
+
+
+def numpy_field(points, directions):
+    """A soft ball: σ = DENSITY·(RADIUS − |p − c|) (negative outside: the ReLU in compositing
+    clears it), colour = sigmoid(p·A + 0.3·unit(d)). points, directions [n, 3] -> [n, 3], [n]."""
+    unit = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    rgb = 1.0 / (1.0 + np.exp(-(points @ COLOUR_WEIGHTS + 0.3 * unit)))
+    sigma = DENSITY * (RADIUS - np.linalg.norm(points - CENTRE, axis=-1))
+    return rgb.astype(np.float32), sigma.astype(np.float32)
+
+
+class TorchField(torch.nn.Module):
+    """The same field in the shape one_forward_pass calls (frequencies 0: the "encoded"
+    inputs are the points and the unit directions)."""
+
+    class config:  # read by one_forward_pass
+        pos_frequencies = 0
+        dir_frequencies = 0
+
+    def forward(self, points, unit_dirs):
+        weights = torch.from_numpy(COLOUR_WEIGHTS)
+        rgb = torch.sigmoid(points @ weights + 0.3 * unit_dirs)
+        sigma = DENSITY * (RADIUS - torch.linalg.vector_norm(points - torch.from_numpy(CENTRE),
+                                                             dim=-1))
+        return rgb, sigma
+
+
+def metadata(H=20, W=16, n_samples=48):
+    poses = procedural_poses(4)
+    K = procedural_intrinsics(100)
+    return {"near": 0.667, "far": 2.0, "n_samples": n_samples, "height": H, "width": W,
+            "intrinsics": scale_intrinsics(K, (100, 100), (H, W)).tolist(),
+            "poses": poses.tolist(), "scene_center": [0.0, 0.0, 0.0], "background": [0, 0, 0]}
+
+
+@pytest.fixture(scope="module")
+def _gpu(_gl_session):
+    gpu = GpuStage(_gl_session)
+    yield gpu
+    gpu.release()
+
+
+@pytest.fixture
+def gpu(gl_ctx, _gpu):
+    return _gpu
+
+
+def reference(meta, pose, H, W, K):
+    with torch.no_grad():
+        result = one_forward_pass(H, W, torch.as_tensor(K, dtype=torch.float32),
+                                  torch.as_tensor(pose, dtype=torch.float32), meta["near"],
+                                  meta["far"], meta["n_samples"], TorchField(), chunksize=4096)
+    return result.rgb.numpy(), result.depth.numpy(), result.opacity.numpy()
+
+
+def assert_frame_matches(frame: Frame, ref) -> None:
+    for name, got, want in (("rgb", frame.rgb, ref[0]), ("depth", frame.depth, ref[1]),
+                            ("opacity", frame.opacity, ref[2])):
+        assert got.shape == want.shape and got.dtype == np.float32, name
+        np.testing.assert_allclose(got, want, atol=ATOL, rtol=0, err_msg=name)
+
+
+def test_render_frame_matches_one_forward_pass(gpu):
+    meta = metadata()  # non-square (20×16) on purpose: H and W must not swap anywhere
+    pipeline = ScenePipeline(meta, numpy_field, block_samples=4096)  # several blocks per frame
+    pose = np.asarray(meta["poses"][1])
+    frame = render_frame(pipeline, gpu, pose, 20, 16)
+    ref = reference(meta, pose, 20, 16, np.asarray(meta["intrinsics"]))
+    assert_frame_matches(frame, ref)
+    # the test means something only if the ball is partly hit: opacity neither all 0 nor all 1
+    assert frame.opacity.min() < 0.05 and frame.opacity.max() > 0.95
+    assert ((frame.opacity > 0.05) & (frame.opacity < 0.95)).any()
+
+
+def test_render_at_another_size_uses_scaled_intrinsics(gpu):
+    meta = metadata(H=20, W=16)
+    pipeline = ScenePipeline(meta, numpy_field)
+    pose = np.asarray(meta["poses"][2])
+    K = scale_intrinsics(meta["intrinsics"], (20, 16), (30, 24))
+    np.testing.assert_array_equal(pipeline.intrinsics(30, 24), K)
+    assert_frame_matches(render_frame(pipeline, gpu, pose, 30, 24),
+                         reference(meta, pose, 30, 24, K))
+
+
+def test_blocks_cover_the_frame_in_order_with_timings():
+    meta = metadata(H=5, W=6, n_samples=4)
+    pipeline = ScenePipeline(meta, numpy_field)
+    blocks = list(pipeline.blocks(np.asarray(meta["poses"][0]), 5, 6, rays_per_block=7))
+    assert [b.first_pixel for b in blocks] == [0, 7, 14, 21, 28]
+    assert [b.n_rays for b in blocks] == [7, 7, 7, 7, 2]
+    assert all(b.rgb.shape == (b.n_rays, 4, 3) and b.sigma.shape == (b.n_rays, 4) for b in blocks)
+    np.testing.assert_array_equal(blocks[0].depths, pipeline.depths)
+    assert all(b.times.rays > 0 and b.times.inference > 0 for b in blocks)
+    assert all(b.times.upload == 0 and b.times.compositing == 0 for b in blocks)  # CPU half only
+
+
+def test_every_stage_is_timed_and_block_size_does_not_change_the_result(gpu):
+    meta = metadata()
+    pose = np.asarray(meta["poses"][0])
+    small = render_frame(ScenePipeline(meta, numpy_field, block_samples=1000), gpu, pose, 20, 16)
+    whole = render_frame(ScenePipeline(meta, numpy_field, block_samples=10**7), gpu, pose, 20, 16)
+    for got, want in ((small.rgb, whole.rgb), (small.depth, whole.depth),
+                      (small.opacity, whole.opacity)):
+        np.testing.assert_array_equal(got, want)
+    times = small.times.milliseconds()
+    assert all(times[stage] > 0 for stage in ("rays", "inference", "upload", "compositing"))
+    assert times["total"] == pytest.approx(sum(times[s] for s in
+                                               ("rays", "inference", "upload", "compositing")))
+    assert small.samples_per_pixel == 48
+
+
+def test_infer_is_replaceable_so_empty_samples_can_be_skipped(gpu):
+    # what an occupancy grid will do: evaluate only samples that can be occupied, σ = 0 for the
+    # rest. The compositor is untouched and the frame is the same as evaluating everything.
+    evaluated = []
+
+    def skipping_infer(points, directions):
+        occupied = np.linalg.norm(points - CENTRE, axis=-1) < RADIUS + 0.05
+        rgb = np.zeros((len(points), 3), np.float32)
+        sigma = np.zeros(len(points), np.float32)
+        rgb[occupied], sigma[occupied] = numpy_field(points[occupied], directions[occupied])
+        evaluated.append(int(occupied.sum()))
+        return rgb, sigma
+
+    meta = metadata()
+    pose = np.asarray(meta["poses"][3])
+    skipped = render_frame(ScenePipeline(meta, skipping_infer), gpu, pose, 20, 16)
+    full = render_frame(ScenePipeline(meta, numpy_field), gpu, pose, 20, 16)
+    assert 0 < sum(evaluated) < 0.5 * 20 * 16 * 48  # most samples were skipped
+    np.testing.assert_allclose(skipped.rgb, full.rgb, atol=ATOL, rtol=0)
+    np.testing.assert_allclose(skipped.opacity, full.opacity, atol=ATOL, rtol=0)
+
+
+def test_view_intrinsics_same_aspect_is_scale_intrinsics():
+    K = procedural_intrinsics(100)
+    np.testing.assert_array_equal(view_intrinsics(K, (100, 100), (64, 64)),
+                                  scale_intrinsics(K, (100, 100), (64, 64)))
+    K = np.array([[80.0, 0.0, 40.0], [0.0, 60.0, 30.0], [0.0, 0.0, 1.0]])  # 60×80, fx ≠ fy
+    np.testing.assert_array_equal(view_intrinsics(K, (60, 80), (30, 40)),
+                                  scale_intrinsics(K, (60, 80), (30, 40)))
+
+
+def test_view_intrinsics_other_aspect_keeps_square_pixels_and_the_vertical_view():
+    K = procedural_intrinsics(100)  # fx = fy = 138.9, cx = cy = 50
+    wide = view_intrinsics(K, (100, 100), (50, 100))  # twice as wide as tall
+    # scaled by the height (0.5): fx = fy = 69.4, cy = 25; the principal point stays centred
+    np.testing.assert_allclose(wide, [[69.444445, 0, 50], [0, 69.444445, 25], [0, 0, 1]],
+                               rtol=1e-7)
+
+
+def test_up_vector_and_orbit_camera_start_at_the_first_training_pose():
+    poses = procedural_poses(6)  # world +z up
+    np.testing.assert_array_equal(up_vector(poses), [0.0, 0.0, 1.0])
+    rotation = np.eye(4)  # the same rig in a world whose up is −y (OpenCV-style world axes)
+    rotation[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]  # +z -> −y
+    np.testing.assert_array_equal(up_vector(rotation @ poses), [0.0, -1.0, 0.0])
+    meta = {"poses": [orbit_pose(40.0, 25.0, 1.3).tolist()], "scene_center": [0, 0, 0]}
+    camera = orbit_camera(meta)
+    assert isinstance(camera, OrbitCamera)
+    np.testing.assert_allclose(camera.pose(), meta["poses"][0], atol=1e-9)
+    camera.rotate(30, 10)
+    camera.reset()
+    np.testing.assert_allclose(camera.pose(), meta["poses"][0], atol=1e-9)
+
+
+def test_frame_over_background_and_image_helpers():
+    # one pixel, opacity 0.25, colour (0.2, 0, 0) over white: 0.2 + 0.75 = 0.95 red, 0.75 g/b
+    frame = Frame(np.array([[[0.2, 0.0, 0.0]]], np.float32), np.array([[1.5]], np.float32),
+                  np.array([[0.25]], np.float32), StageTimes(), 1)
+    np.testing.assert_allclose(frame.over((1.0, 1.0, 1.0)), [[[0.95, 0.75, 0.75]]], rtol=1e-6)
+    # depth 1.5 between near 1 and far 3 -> 0.25 grey; clipped outside
+    np.testing.assert_allclose(depth_image(np.array([[1.5, 0.0, 9.0]]), 1.0, 3.0),
+                               [[[0.25] * 3, [0.0] * 3, [1.0] * 3]])
+    np.testing.assert_array_equal(to_uint8(np.array([0.0, 0.5, 1.0, 2.0, -1.0])),
+                                  [0, 128, 255, 255, 0])
+
+
+def test_pipeline_rejects_impossible_settings():
+    with pytest.raises(ValueError, match="n_samples"):
+        ScenePipeline(metadata(), numpy_field, n_samples=0)
+    with pytest.raises(ValueError, match="block_samples"):
+        ScenePipeline(metadata(), numpy_field, block_samples=0)

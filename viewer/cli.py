@@ -1,0 +1,205 @@
+"""`nerf-view`: show an exported model in a window, or render it headless. Parses arguments and
+calls viewer.headless / viewer.app; the only logic here is which of them to call."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from export.files import OneLineArgumentParser, UserError, cli_entry
+from viewer.headless import IMAGE_SUFFIXES, VIDEO_SUFFIXES, VIEWS, RenderSettings
+from viewer.pipeline import DEFAULT_BLOCK_SAMPLES, DEFAULT_CHUNK
+
+EPILOG = """\
+window controls: left-drag rotate · right-drag or shift+drag pan · scroll zoom · R reset ·
+1/2/3 RGB/depth/opacity · +/- render resolution · S screenshot · Esc/Q quit
+(image models: drag pans, scroll zooms, R resets)
+
+examples:
+  nerf-view model.onnx                                     # window
+  nerf-view model.onnx --headless --out frame.png --azimuth 30
+  nerf-view model.onnx --headless --poses test.npz --out renders.npz
+  nerf-view model.onnx --headless --turntable 60 --out orbit.gif
+  nerf-view image.onnx --headless --out big.png --width 2048
+"""
+
+
+def _positive(kind, option: str):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            noun = "an integer" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"{option} needs {noun}, got {text!r}")
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"{option} must be > 0, got {text}")
+        return value
+
+    return parse
+
+
+def _number(option: str):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{option} needs a number, got {text!r}")
+        if value != value or value in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"{option} must be finite, got {text}")
+        return value
+
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineArgumentParser(
+        prog="nerf-view",
+        description="Show a nerf-onnx model (scene or image) in an OpenGL window, or render it\n"
+                    "headless. Needs OpenGL 4.3 with compute shaders (Mesa llvmpipe works).",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("model", type=Path, help="model.onnx written by nerf-export")
+    p.add_argument("--headless", action="store_true",
+                   help="render to --out without a window (EGL, no display needed)")
+    p.add_argument("--out", type=Path,
+                   help="headless output: frame .png; with --poses a .npz or a folder; "
+                        "with --turntable a .gif or .mp4")
+    p.add_argument("--poses", type=Path, metavar="FILE.npz",
+                   help="render every pose of a course-format .npz (PSNR when it has images)")
+    p.add_argument("--turntable", type=_positive(int, "--turntable"), metavar="N",
+                   help="an N-frame orbit at the training elevation")
+    p.add_argument("--fps", type=_positive(float, "--fps"), default=24.0,
+                   help="turntable frame rate (default 24)")
+    p.add_argument("--width", type=_positive(int, "--width"),
+                   help="render width (default: the model's; window: the window's)")
+    p.add_argument("--height", type=_positive(int, "--height"),
+                   help="render height (one of width/height keeps the aspect ratio)")
+    p.add_argument("--azimuth", type=_number("--azimuth"), help="degrees about the up axis")
+    p.add_argument("--elevation", type=_number("--elevation"), help="degrees above the horizon")
+    p.add_argument("--radius", type=_positive(float, "--radius"),
+                   help="distance from the scene centre")
+    p.add_argument("--view", choices=VIEWS, default="rgb",
+                   help="headless picture: rgb (default), depth or opacity")
+    p.add_argument("--samples", type=_positive(int, "--samples"),
+                   help="samples per ray (default: the model's)")
+    p.add_argument("--chunk", type=_positive(int, "--chunk"), default=DEFAULT_CHUNK,
+                   help=f"samples per onnxruntime call (default {DEFAULT_CHUNK})")
+    p.add_argument("--block", type=_positive(int, "--block"), default=DEFAULT_BLOCK_SAMPLES,
+                   help=f"samples per pipeline block (default {DEFAULT_BLOCK_SAMPLES})")
+    p.add_argument("--provider", default="cpu",
+                   help="onnxruntime provider: cpu (default), cuda, ...")
+    p.add_argument("--threads", type=_positive(int, "--threads"),
+                   help="onnxruntime threads (default: all cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    window = p.add_argument_group("window mode")
+    window.add_argument("--script", type=Path, metavar="FILE.json",
+                        help="scripted input (drags, keys, screenshots) for tests and demos")
+    window.add_argument("--max-frames", type=_positive(int, "--max-frames"),
+                        help="quit after this many rendered frames")
+    window.add_argument("--screenshot-dir", type=Path, default=Path("."),
+                        help="where S saves screenshots (default: here)")
+    return p
+
+
+def _check(args, parser) -> None:
+    """Option combinations, before anything is opened."""
+    if args.poses and args.turntable:
+        parser.error("--poses and --turntable cannot be combined")
+    if not args.headless:
+        given = [name for name, value in (("--out", args.out), ("--poses", args.poses),
+                                          ("--turntable", args.turntable)) if value]
+        if given:
+            parser.error(f"{given[0]} needs --headless")
+        return
+    if args.script or args.max_frames:
+        parser.error("--script and --max-frames apply to the window, not --headless")
+    if args.out is None:
+        parser.error("--headless needs --out")
+    suffix = args.out.suffix.lower()
+    if args.turntable and suffix not in VIDEO_SUFFIXES:
+        parser.error(f"--out for --turntable must end in .gif or .mp4, got {args.out}")
+    if args.poses and suffix not in ("", ".npz") and not args.out.is_dir():
+        parser.error(f"--out for --poses must be a .npz file or a folder, got {args.out}")
+    if not (args.poses or args.turntable) and suffix not in IMAGE_SUFFIXES:
+        parser.error(f"--out must be an image file ({', '.join(IMAGE_SUFFIXES)}), "
+                     f"got {args.out}")
+
+
+def _headless(args, model, poses: dict | None) -> None:
+    from viewer import headless
+
+    if model.is_image:
+        if args.poses or args.turntable:
+            raise UserError(f"{args.model}: an image model has no cameras; "
+                            "--poses and --turntable need a scene model")
+        headless.render_image_file(model, args.out, args.width, args.height, args.chunk)
+        return
+    settings = RenderSettings(args.chunk, args.samples, args.block)
+    if args.poses:
+        headless.render_poses(model, poses, args.out, args.width, args.height, settings,
+                              progress=not args.quiet)
+    elif args.turntable:
+        headless.render_turntable(model, args.turntable, args.out, args.width, args.height,
+                                  args.azimuth, args.elevation, args.radius, args.view,
+                                  args.fps, settings, progress=not args.quiet)
+    else:
+        headless.render_view_file(model, args.out, args.width, args.height, args.azimuth,
+                                  args.elevation, args.radius, args.view, settings)
+
+
+def _quiet_onnxruntime() -> None:
+    """onnxruntime logs failed kernels to stderr itself (coloured, multi-line); the viewer
+    reports them (window title, one-line errors), so only its fatal messages stay."""
+    try:
+        import onnxruntime
+    except ImportError:
+        return  # open_model says what is missing
+    onnxruntime.set_default_logger_severity(4)
+
+
+@cli_entry
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _check(args, parser)
+    poses = None
+    if args.poses:
+        from viewer.headless import read_poses_file
+
+        poses = read_poses_file(args.poses)  # a broken file fails before the model loads
+    from export.runtime import open_model
+
+    _quiet_onnxruntime()
+    try:
+        model = open_model(args.model, provider=args.provider, threads=args.threads)
+    except ValueError as error:
+        raise UserError(str(error)) from None
+    if model.is_image:
+        scene_only = [name for name, value in (
+            ("--azimuth", args.azimuth), ("--elevation", args.elevation),
+            ("--radius", args.radius), ("--samples", args.samples),
+            ("--view", args.view != "rgb")) if value is not None and value is not False]
+        if scene_only:
+            raise UserError(f"{args.model}: {scene_only[0]} applies to scene models; "
+                            "this is an image model")
+    if args.headless:
+        _headless(args, model, poses)
+        return 0
+    from viewer.app import AppOptions, load_script, run_app
+
+    script = load_script(args.script) if args.script else None
+    options = AppOptions(width=args.width, height=args.height, chunk=args.chunk,
+                         samples=args.samples, block_samples=args.block,
+                         screenshot_dir=args.screenshot_dir, max_frames=args.max_frames,
+                         azimuth=args.azimuth, elevation=args.elevation, radius=args.radius)
+    stats = run_app(model, options, script)
+    print(f"nerf-view: {stats.frames} frames rendered; last title: {stats.title}")
+    if stats.errors:  # they were shown in the title; repeat them where a log can see them
+        print(f"nerf-view: {len(stats.errors)} error(s) shown, the last: {stats.errors[-1]}",
+              file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,319 @@
+"""Headless rendering (EGL, no display): one frame, every pose of a course-format file, a
+turntable GIF/MP4, or an image model at any size. Every file is written atomically.
+
+Colour conventions: `.npz` outputs hold the raw composite Σ wᵢcᵢ exactly as `nerf-train render`
+(train.render.render_poses_file) saves it; images meant to be looked at (PNG, GIF, MP4) show the
+composite over the model's background colour, as the window does.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from export.files import UserError, atomic_path, ensure_dir
+from viewer.pipeline import (DEFAULT_BLOCK_SAMPLES, DEFAULT_CHUNK, Frame, GpuStage,
+                             ScenePipeline, depth_image, onnx_infer, orbit_camera, render_frame,
+                             to_uint8, view_intrinsics)
+
+VIEWS = ("rgb", "depth", "opacity")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+VIDEO_SUFFIXES = (".gif", ".mp4")
+
+
+# --- inputs ----------------------------------------------------------------------------------
+
+def read_poses_file(path: str | Path) -> dict:
+    """A course-format .npz to render: `poses` [N, 4, 4] (or [N, 3, 4]) required, `images`
+    [N, H, W, 3|4] (uint8 or float) and `intrinsics` [3, 3] optional. Returns float32 arrays
+    poses, and images [N, H, W, 3] / intrinsics when present. UserError naming the file otherwise.
+
+    The torch-free twin of train.render.load_poses_file (which imports torch with its module);
+    tests/viewer/test_headless.py checks that the two agree.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such poses file")
+    if not zipfile.is_zipfile(path):
+        raise UserError(f"{path}: not a readable .npz (not a zip archive)")
+    try:
+        with np.load(path) as data:
+            arrays = {key: data[key] for key in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+        reason = " ".join(str(error).split())[:120] or type(error).__name__
+        raise UserError(f"{path}: not a readable .npz ({reason})") from None
+    poses = arrays.get("poses")
+    if poses is None:
+        raise UserError(f"{path}: no 'poses' array (keys: {sorted(arrays)})")
+    if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)) or len(poses) == 0:
+        raise UserError(f"{path}: 'poses' must be [N, 4, 4], got {list(poses.shape)}")
+    if not np.isfinite(poses).all():
+        raise UserError(f"{path}: 'poses' contains NaN or infinity")
+    if poses.shape[1] == 3:
+        bottom = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (len(poses), 1, 4))
+        poses = np.concatenate((poses, bottom), axis=1)
+    out = {"poses": poses.astype(np.float32)}
+    images = arrays.get("images")
+    if images is not None:
+        if images.ndim != 4 or images.shape[0] != len(poses) or images.shape[-1] not in (3, 4):
+            raise UserError(f"{path}: 'images' must be [N, H, W, 3] matching poses, "
+                            f"got {list(images.shape)}")
+        scale = 255.0 if images.dtype == np.uint8 else 1.0
+        out["images"] = (images.astype(np.float32) / scale)[..., :3]
+    if "intrinsics" in arrays:
+        K = arrays["intrinsics"].astype(np.float32)
+        if K.shape != (3, 3) or not np.isfinite(K).all():
+            raise UserError(f"{path}: 'intrinsics' must be a finite [3, 3] matrix")
+        out["intrinsics"] = K
+    return out
+
+
+def camera_pose(metadata: dict, azimuth: float | None = None, elevation: float | None = None,
+                radius: float | None = None) -> np.ndarray:
+    """[4, 4] c2w: the first training pose when no angle/radius is given; otherwise the orbit
+    camera around scene_center that starts there, with the given azimuth/elevation (degrees,
+    about the scene's up axis) and radius replacing its own."""
+    if azimuth is None and elevation is None and radius is None:
+        return np.asarray(metadata["poses"][0], dtype=np.float64)
+    camera = orbit_camera(metadata)
+    if radius is not None:
+        if not (math.isfinite(radius) and radius > 0):
+            raise UserError(f"--radius must be a positive number, got {radius}")
+        camera.radius = float(radius)
+    if azimuth is not None:
+        camera.azimuth = float(azimuth)
+    if elevation is not None:
+        camera.elevation = float(np.clip(elevation, -89.0, 89.0))
+    return camera.pose()
+
+
+def psnr(rendered: np.ndarray, target: np.ndarray) -> float:
+    """10·log10(1 / MSE) in dB (train.metrics.psnr's formula), inf for identical images."""
+    mse = float(np.mean((np.asarray(rendered, np.float64) - np.asarray(target, np.float64)) ** 2))
+    return math.inf if mse == 0 else -10.0 * math.log10(mse)
+
+
+# --- outputs ---------------------------------------------------------------------------------
+
+def write_png(path: str | Path, image: np.ndarray) -> Path:
+    """[H, W, 3] float in [0, 1] -> 8-bit image file (format from the suffix), atomically."""
+    from PIL import Image
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(to_uint8(image)).save(tmp)
+    return Path(path)
+
+
+def write_video(path: str | Path, frames: list[np.ndarray], fps: float = 24.0) -> Path:
+    """uint8 frames [H, W, 3] -> .gif (Pillow) or .mp4 (imageio-ffmpeg when installed; else a
+    .gif beside it, with a printed note). Returns the path written."""
+    path = Path(path)
+    if path.suffix == ".mp4":
+        if importlib.util.find_spec("imageio_ffmpeg") is not None:
+            import imageio.v3 as iio
+
+            with atomic_path(path) as tmp:
+                iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264",
+                            macro_block_size=1)
+            return path
+        gif = path.with_suffix(".gif")
+        print(f"note: writing {gif.name} instead of {path.name}: mp4 needs imageio-ffmpeg "
+              f"(pip install imageio-ffmpeg)")
+        path = gif
+    from PIL import Image
+
+    images = [Image.fromarray(frame) for frame in frames]
+    with atomic_path(path) as tmp:
+        images[0].save(tmp, save_all=True, append_images=images[1:], loop=0,
+                       duration=max(1, round(1000.0 / fps)), disposal=1)
+    return path
+
+
+def frame_picture(frame: Frame, view: str, near: float, far: float, background) -> np.ndarray:
+    """[H, W, 3] float of one of the VIEWS, as the window draws it."""
+    if view == "depth":
+        return depth_image(frame.depth, near, far)
+    if view == "opacity":
+        return np.repeat(frame.opacity[..., None], 3, axis=-1)
+    return frame.over(background)
+
+
+# --- rendering -------------------------------------------------------------------------------
+
+@dataclass
+class RenderSettings:
+    """What every scene render shares. chunk: samples per onnxruntime call; samples: per-ray
+    samples (None = the model's); block_samples: samples per pipeline block."""
+
+    chunk: int = DEFAULT_CHUNK
+    samples: int | None = None
+    block_samples: int = DEFAULT_BLOCK_SAMPLES
+
+
+class HeadlessRenderer:
+    """A scene model, an EGL context and the shared pipeline: `render(pose, H, W, K)` -> Frame.
+
+    model: export.runtime.OnnxModel of a scene kind. Use as a context manager (frees the GL
+    objects and the context).
+    """
+
+    def __init__(self, model, settings: RenderSettings = RenderSettings(), ctx=None):
+        from viewer.gl import create_context
+
+        self.model = model
+        self.metadata = model.metadata
+        self.pipeline = ScenePipeline(model.metadata, onnx_infer(model, settings.chunk),
+                                      settings.samples, settings.block_samples)
+        self._own_ctx = ctx is None
+        self.ctx = create_context(require=430) if ctx is None else ctx
+        self.gpu = GpuStage(self.ctx)
+
+    def render(self, pose, height: int | None = None, width: int | None = None, K=None) -> Frame:
+        height = height or self.pipeline.train_hw[0]
+        width = width or self.pipeline.train_hw[1]
+        return render_frame(self.pipeline, self.gpu, pose, height, width, K)
+
+    def close(self) -> None:
+        self.gpu.release()
+        if self._own_ctx:
+            self.ctx.release()
+
+    def __enter__(self) -> "HeadlessRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _size(metadata: dict, width: int | None, height: int | None) -> tuple[int, int]:
+    """(height, width): the model's size where not given; one given keeps the aspect ratio."""
+    H, W = int(metadata["height"]), int(metadata["width"])
+    if width and not height:
+        height = max(1, round(width * H / W))
+    if height and not width:
+        width = max(1, round(height * W / H))
+    return (height or H), (width or W)
+
+
+def render_view_file(model, out: Path, width=None, height=None, azimuth=None, elevation=None,
+                     radius=None, view: str = "rgb", settings: RenderSettings = RenderSettings()
+                     ) -> Frame:
+    """One frame of a scene model to an image file (PNG/JPEG)."""
+    pose = camera_pose(model.metadata, azimuth, elevation, radius)
+    height, width = _size(model.metadata, width, height)
+    with HeadlessRenderer(model, settings) as renderer:
+        frame = renderer.render(pose, height, width)
+        picture = frame_picture(frame, view, renderer.pipeline.near, renderer.pipeline.far,
+                                renderer.pipeline.background)
+    write_png(out, picture)
+    ms = frame.times.milliseconds()
+    print(f"{width}×{height}, {frame.samples_per_pixel} samples/pixel in {ms['total']:.0f} ms "
+          f"(rays {ms['rays']:.0f}, inference {ms['inference']:.0f}, upload {ms['upload']:.0f}, "
+          f"compositing {ms['compositing']:.0f}) -> {out}")
+    return frame
+
+
+def render_poses(model, poses, out: Path, width=None, height=None,
+                 settings: RenderSettings = RenderSettings(), progress: bool = True) -> dict:
+    """Render every pose of a course-format .npz (poses: its path, or what `read_poses_file`
+    returned). out: a .npz (images/depth/opacity float32,
+    poses, intrinsics: the layout of `nerf-train render`) or a folder (view_000.png, ...).
+
+    Size and K come from the file when it has them (images, intrinsics), else from the model;
+    width/height rescale them. Prints per-view PSNR when the file has images.
+    Returns {"images", "depth", "opacity", "psnr" (list or None)}.
+    """
+    from tqdm.auto import tqdm
+
+    data = poses if isinstance(poses, dict) else read_poses_file(poses)
+    metadata = model.metadata
+    if "images" in data:
+        source_hw = tuple(int(n) for n in data["images"].shape[1:3])
+    else:
+        source_hw = (int(metadata["height"]), int(metadata["width"]))
+    if "intrinsics" in data:
+        K = data["intrinsics"].astype(np.float64)
+    else:
+        K = view_intrinsics(metadata["intrinsics"], (metadata["height"], metadata["width"]),
+                            source_hw)
+    target_hw = source_hw
+    if width or height:
+        target_hw = _size({"height": source_hw[0], "width": source_hw[1]}, width, height)
+        K = view_intrinsics(K, source_hw, target_hw)
+    to_folder = out.suffix != ".npz"
+    if to_folder:
+        ensure_dir(out)
+    compare = "images" in data and target_hw == source_hw
+    images, depth, opacity, scores = [], [], [], []
+    with HeadlessRenderer(model, settings) as renderer:
+        for i, pose in enumerate(tqdm(data["poses"], desc="render", unit="view",
+                                      disable=not progress)):
+            frame = renderer.render(pose, target_hw[0], target_hw[1], K)
+            images.append(frame.rgb)
+            depth.append(frame.depth)
+            opacity.append(frame.opacity)
+            if to_folder:
+                write_png(out / f"view_{i:03d}.png", frame.over(renderer.pipeline.background))
+            if compare:
+                scores.append(psnr(frame.rgb, data["images"][i]))
+                print(f"view {i}: PSNR {scores[-1]:.2f} dB")
+    result = {"images": np.stack(images), "depth": np.stack(depth),
+              "opacity": np.stack(opacity)}
+    if not to_folder:
+        with atomic_path(out) as tmp:
+            np.savez(tmp, **result, poses=data["poses"], intrinsics=K.astype(np.float32))
+    where = f"{out}/" if to_folder else str(out)
+    if scores:
+        print(f"mean PSNR {np.mean(scores):.2f} dB over {len(scores)} views -> {where}")
+    else:
+        if "images" in data and not compare:
+            print("(no PSNR: rendered at another size than the file's images)")
+        print(f"rendered {len(images)} views -> {where}")
+    result["psnr"] = scores or None
+    return result
+
+
+def render_turntable(model, frames: int, out: Path, width=None, height=None, azimuth=None,
+                     elevation=None, radius=None, view: str = "rgb", fps: float = 24.0,
+                     settings: RenderSettings = RenderSettings(), progress: bool = True) -> Path:
+    """`frames` views on a full circle about the scene's up axis around scene_center, at the
+    first training pose's elevation and distance (or the given ones), starting at its azimuth
+    (or `azimuth`), written as a GIF or MP4. Returns the file written."""
+    from tqdm.auto import tqdm
+
+    if frames < 1:
+        raise UserError(f"--turntable needs at least 1 frame, got {frames}")
+    camera = orbit_camera(model.metadata)
+    start_pose = camera_pose(model.metadata, azimuth, elevation, radius)
+    camera = type(camera).from_pose(start_pose, camera.target, camera.up)
+    start = camera.azimuth
+    height, width = _size(model.metadata, width, height)
+    pictures = []
+    with HeadlessRenderer(model, settings) as renderer:
+        for k in tqdm(range(frames), desc="turntable", unit="frame", disable=not progress):
+            camera.azimuth = start + 360.0 * k / frames
+            frame = renderer.render(camera.pose(), height, width)
+            pictures.append(to_uint8(frame_picture(frame, view, renderer.pipeline.near,
+                                                   renderer.pipeline.far,
+                                                   renderer.pipeline.background)))
+    written = write_video(out, pictures, fps)
+    print(f"{frames} frames at {width}×{height} -> {written}")
+    return written
+
+
+def render_image_file(model, out: Path, width=None, height=None,
+                      chunk: int = DEFAULT_CHUNK) -> np.ndarray:
+    """An image model evaluated on a width × height grid over [0, 1]² (default: the fitted
+    size) and written as an image file. Returns the [H, W, 3] float32 render."""
+    from viewer.image_view import render_image
+
+    height, width = _size(model.metadata, width, height)
+    image = render_image(model, width, height, chunk)
+    write_png(out, image)
+    print(f"{width}×{height} -> {out}")
+    return image
