@@ -7,11 +7,13 @@ milliseconds instead of an export's seconds."""
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import re
 import select
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -120,6 +122,16 @@ def models(tmp_path_factory) -> dict[str, Path]:
             "image": ramp_image_model(folder / "ramps.onnx")}
 
 
+def _die_with_parent() -> None:
+    """In the child before exec (Linux): SIGTERM when pytest dies, so that a killed or crashed
+    test run never leaves its X server behind (the fixture's teardown would not run)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 @pytest.fixture(scope="module")
 def xvfb():
     """A private X server on a free display (Xvfb picks it: -displayfd); skips with the reason
@@ -130,7 +142,8 @@ def xvfb():
     read_end, write_end = os.pipe()
     server = subprocess.Popen([executable, "-displayfd", str(write_end), "-screen", "0",
                                "640x480x24", "-nolisten", "tcp"], pass_fds=(write_end,),
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              preexec_fn=_die_with_parent)
     os.close(write_end)
     # read up to the newline before closing: Xvfb writes the number and the newline separately
     # and exits ("cannot write display number") if the pipe is gone in between
