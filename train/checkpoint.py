@@ -20,6 +20,7 @@ import torch
 
 from export.files import UserError, atomic_path
 from train import __version__
+from train.fast import FastConfig, FastField
 from train.models import ImageMLP, ImageMLPConfig, NerfConfig, NerfMLP
 
 CHECKPOINT_FORMAT = 1
@@ -28,6 +29,7 @@ CHECKPOINT_FORMAT = 1
 MODEL_KINDS: dict[str, tuple[type, type]] = {
     "image": (ImageMLPConfig, ImageMLP),
     "nerf": (NerfConfig, NerfMLP),
+    "fast": (FastConfig, FastField),
 }
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -16,6 +17,7 @@ from train.checkpoint import build_model, load_checkpoint, save_checkpoint
 from train.data import Scene, split_views
 from train.encoding import positional_encoding
 from train.metrics import psnr
+from train.fast import FastConfig, FastField, carve_occupancy, foreground_mask, render_rays
 from train.models import NerfMLP
 from train.presets import ScenePreset
 from train.rays import get_rays
@@ -66,13 +68,25 @@ def render_config_for(scene: Scene, preset: ScenePreset, train_idx, test_idx) ->
 @torch.no_grad()
 def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15,
                 device="cpu") -> RenderResult:
-    """Render one view with the torch reference `one_forward_pass` (fp32, no grad)."""
+    """Render one view in fp32 without grad: the torch reference for every other renderer.
+
+    The handout MLP goes through `one_forward_pass`; the fast field through `render_rays`
+    (occupancy skipping, exact: skipped samples are the ones its occupancy grid rules out).
+    """
     model.eval()
-    return one_forward_pass(
-        H, W, torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32, device=device),
-        torch.as_tensor(np.asarray(pose), dtype=torch.float32, device=device),
-        near, far, n_samples, model, chunksize=chunk,
-    )
+    K = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32, device=device)
+    c2w = torch.as_tensor(np.asarray(pose), dtype=torch.float32, device=device)
+    if isinstance(model, NerfMLP):
+        return one_forward_pass(H, W, K, c2w, near, far, n_samples, model, chunksize=chunk)
+    origins, directions = get_rays(H, W, K, c2w)
+    origins, directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    rays_per_chunk = max(1, chunk // n_samples)
+    parts = [render_rays(model, o, d, near, far, n_samples)
+             for o, d in zip(origins.split(rays_per_chunk), directions.split(rays_per_chunk))]
+    return RenderResult(**{
+        name: torch.cat([getattr(p, name) for p in parts]).reshape(H, W, *getattr(parts[0], name).shape[1:])
+        for name in RenderResult.__dataclass_fields__
+    })
 
 
 def evaluate(model, scene: Scene, test_idx, near, far, n_samples, chunk, device):
@@ -134,13 +148,18 @@ def train_scene(
         raise UserError(f"{scene.name}: need 0 <= near < far, got near={near}, far={far}")
     render_config = render_config_for(scene, preset, train_idx, test_idx)
 
-    model: torch.nn.Module = NerfMLP(preset.model)
-    optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
+    kind, model = make_model(preset, scene)
+    if kind == "fast":
+        carved = carve_occupancy(model, scene.images[train_idx], scene.poses[train_idx],
+                                 scene.intrinsics, scene.background)
+        if carved is not None and progress:
+            print(f"visual hull: {100 * carved:.1f}% of the occupancy grid is occupied")
+    optimizer = make_optimizer(model, preset)
     start_iteration, curve, time_curve, elapsed_before = 0, [], [], 0.0
     if resume is not None:
         payload = load_checkpoint(resume)
         model = build_model(payload, resume).train()
-        optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
+        optimizer = make_optimizer(model, preset)
         if payload.get("optimizer"):
             optimizer.load_state_dict(payload["optimizer"])
         start_iteration = int(payload["iteration"])
@@ -152,15 +171,28 @@ def train_scene(
     images = torch.as_tensor(scene.images[train_idx], device=device)  # [n_train, H, W, 3]
     K = torch.as_tensor(scene.intrinsics, dtype=torch.float32, device=device)
     poses = torch.as_tensor(scene.poses[train_idx], dtype=torch.float32, device=device)
-    if preset.rays_per_batch is not None:
+    if preset.rays_per_batch is not None or kind == "fast":
         rays = [get_rays(scene.H, scene.W, K, pose) for pose in poses]
         all_origins = torch.stack([o for o, _ in rays]).reshape(-1, 3)
         all_dirs = torch.stack([d for _, d in rays]).reshape(-1, 3)
         all_rgb = images.reshape(-1, 3)
+    if kind == "fast":
+        # Rays through (dilated) background pixels miss the visual hull: every sample is
+        # skipped, they render exactly the background and carry no gradient. Draw batches
+        # from the rest, plus a 5% share of all rays so nothing is excluded outright.
+        mask = foreground_mask(scene.images[train_idx], scene.background)
+        everything = torch.arange(all_rgb.shape[0])
+        if mask is None:
+            ray_pool = everything
+        else:
+            useful = torch.nonzero(mask.reshape(-1)).squeeze(1)
+            extra = everything[torch.randperm(everything.shape[0], generator=generator)
+                               [: max(1, everything.shape[0] // 20)]]
+            ray_pool = torch.cat((useful, extra))
 
     def save(iteration, metrics):
         if out_dir is not None:
-            save_checkpoint(Path(out_dir) / "checkpoint.pt", kind="nerf", model=model,
+            save_checkpoint(Path(out_dir) / "checkpoint.pt", kind=kind, model=model,
                             render_config=render_config, iteration=iteration, metrics=metrics,
                             optimizer=optimizer)
 
@@ -188,6 +220,14 @@ def train_scene(
                                           preset.n_samples, model, chunksize=preset.chunk,
                                           perturb=preset.perturb)
             prediction, target = result.rgb.float(), images[pick]
+        elif kind == "fast":
+            index = ray_pool[torch.randint(0, ray_pool.shape[0], (preset.rays_per_batch,),
+                                           generator=generator)].to(device)
+            result = render_rays(model, all_origins[index], all_dirs[index], near, far,
+                                 preset.n_samples, perturb=preset.perturb, generator=generator,
+                                 autocast=autocast(preset.precision, device),
+                                 intermediates=False)
+            prediction, target = result.rgb, all_rgb[index]
         else:
             prediction, target = _ray_batch_step(model, preset, all_rgb, all_origins, all_dirs,
                                                  near, far, generator, device)
@@ -197,6 +237,16 @@ def train_scene(
         optimizer.step()
 
         elapsed = elapsed_before + time.perf_counter() - start
+        if preset.lr_decay < 1.0:  # exponential decay over the run (iterations or budget)
+            progress_fraction = iteration / preset.iterations
+            if time_budget is not None:
+                progress_fraction = max(progress_fraction, elapsed / time_budget)
+            for group in optimizer.param_groups:
+                group["lr"] = preset.lr * preset.lr_decay ** min(progress_fraction, 1.0)
+        if kind == "fast" and iteration >= preset.occupancy_warmup and \
+                iteration % preset.occupancy_every == 0:
+            step = (far - near) / preset.n_samples
+            model.update_occupancy(preset.occupancy_alpha / step, generator=generator)
         out_of_time = time_budget is not None and elapsed >= time_budget
         if iteration % preset.eval_every == 0 or iteration == preset.iterations or out_of_time:
             mean, per_view, renders = evaluate(model, scene, test_idx, near, far,
@@ -218,6 +268,23 @@ def train_scene(
     return SceneFitResult(model=model.cpu(), test_psnr=mean, per_view=per_view, curve=curve,
                           time_curve=time_curve, seconds=seconds, iteration=iteration,
                           test_renders=[_cpu(r) for r in renders])
+
+
+def make_model(preset: ScenePreset, scene: Scene) -> tuple[str, torch.nn.Module]:
+    """(kind, module) for the preset's model config; the fast field's box fits the scene."""
+    if isinstance(preset.model, FastConfig):
+        center, radius = scene.scene_bounds()
+        config = dataclasses.replace(preset.model, center=tuple(float(c) for c in center),
+                                     radius=float(radius))
+        return "fast", FastField(config)
+    return "nerf", NerfMLP(preset.model)
+
+
+def make_optimizer(model: torch.nn.Module, preset: ScenePreset) -> torch.optim.Optimizer:
+    if isinstance(model, FastField):  # grids like instant-ngp's: tiny eps, β2 0.99
+        return torch.optim.Adam(model.parameters(), lr=preset.lr, betas=(0.9, 0.99), eps=1e-15,
+                                fused=True)
+    return torch.optim.Adam(model.parameters(), lr=preset.lr)
 
 
 def _cpu(render: RenderResult) -> RenderResult:

@@ -5,13 +5,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from train.fast import FastConfig
 from train.models import NerfConfig
 
 
 @dataclass
 class ScenePreset:
     name: str = "course"
-    model: NerfConfig = field(default_factory=NerfConfig)
+    model: NerfConfig | FastConfig = field(default_factory=NerfConfig)
     """The network (the handout's Figure 4 MLP by default)."""
     iterations: int = 3000
     lr: float = 5e-4
@@ -33,6 +34,14 @@ class ScenePreset:
     chunk: int = 2**15
     """Samples per network call (memory bound, not a quality knob)."""
     seed: int = 0
+    lr_decay: float = 1.0
+    """Final learning rate as a fraction of `lr` (exponential decay); 1 = constant."""
+    occupancy_every: int = 16
+    """Fast field: re-estimate the occupancy grid every this many iterations..."""
+    occupancy_warmup: int = 256
+    """...after this many iterations (until then only the visual hull prunes)."""
+    occupancy_alpha: float = 0.01
+    """A cell stays occupied while σ·δ (δ = (far − near)/n_samples) exceeds this."""
 
     def validate(self) -> None:
         checks = {
@@ -59,6 +68,12 @@ PRESETS: dict[str, ScenePreset] = {
     # The handout verbatim: Lx=10, Ld=4, lr 5e-4, 3000 iterations, 64 samples, near 0.667,
     # far 2, one random whole training image per iteration, evaluation every 25 iterations.
     "course": ScenePreset(name="course"),
+    # The CPU recipe: multiresolution dense grids + tiny MLPs (train/fast.py), 4096 random rays
+    # per step across all images, 128 jittered samples of which only those in occupied cells
+    # (visual hull ∧ density) reach the network. Meant to be run with --time-budget.
+    "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=1e-2,
+                        n_samples=128, rays_per_batch=4096, perturb=True, eval_every=500,
+                        lr_decay=0.1),
 }
 
 

@@ -1,0 +1,263 @@
+"""The CPU-first scene model: multiresolution dense feature grids + tiny MLPs + occupancy grid.
+
+Why this field: on 2 cores the handout's 8×256 MLP costs ~1.2 MFLOP per sample; trilinear
+lookups into a few dense grids followed by two 64-wide layers cost ~20× less, and the grids
+learn local detail in a few hundred steps (the idea of instant-ngp / DVGO, without hashing:
+at 100–200 px a 128³ finest level already matches the pixel footprint). Every op here exists
+in ONNX (GridSample-20 for the 3D trilinear lookups), so the model exports as it trains.
+
+An occupancy grid (a [G, G, G] bitfield over the same box, a buffer of the module so it travels
+in the checkpoint and the ONNX metadata) marks the cells that can hold density; samples in
+empty cells are skipped while training and rendering.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from train.encoding import encoded_dim, positional_encoding
+
+
+@dataclass
+class FastConfig:
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Centre of the axis-aligned box the grids cover (world units)."""
+    radius: float = 0.7
+    """Half the side of that box; points outside it have zero density."""
+    resolutions: tuple[int, ...] = (16, 24, 36, 54, 80, 120)
+    """Cells per side of each feature grid, coarse to fine."""
+    features: int = 2
+    """Feature channels per level."""
+    hidden: int = 64
+    """Width of the density and colour MLPs."""
+    geo_features: int = 15
+    """Features the density MLP hands to the colour MLP (besides σ)."""
+    dir_frequencies: int = 4
+    """Positional encoding of the view direction (27 inputs for L = 4)."""
+    occupancy_resolution: int = 64
+    """Cells per side of the occupancy bitfield."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["center"], d["resolutions"] = list(self.center), list(self.resolutions)
+        return d
+
+    def __post_init__(self):
+        self.center = tuple(float(c) for c in self.center)
+        self.resolutions = tuple(int(r) for r in self.resolutions)
+
+
+class FastField(nn.Module):
+    """forward_raw(points [n, 3], directions [n, 3]) -> rgb [n, 3], sigma [n] (≥ 0)."""
+
+    def __init__(self, config: FastConfig = FastConfig()):
+        super().__init__()
+        self.config = config
+        c = config
+        self.grids = nn.ParameterList([
+            nn.Parameter(torch.empty(1, c.features, r, r, r).uniform_(-1e-4, 1e-4))
+            for r in c.resolutions
+        ])
+        in_dim = c.features * len(c.resolutions)
+        self.density_net = nn.Sequential(
+            nn.Linear(in_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1 + c.geo_features))
+        self.color_net = nn.Sequential(
+            nn.Linear(c.geo_features + encoded_dim(3, c.dir_frequencies), c.hidden), nn.ReLU(),
+            nn.Linear(c.hidden, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 3))
+        self.register_buffer("center", torch.tensor(c.center, dtype=torch.float32))
+        G = c.occupancy_resolution
+        # density EMA per occupancy cell (training only) and the bitfield derived from it
+        self.register_buffer("occupancy_density", torch.zeros(G, G, G))
+        self.register_buffer("occupancy", torch.ones(G, G, G, dtype=torch.bool))
+
+    # -- field ------------------------------------------------------------------------
+    def normalise(self, points: torch.Tensor) -> torch.Tensor:
+        """World points [n, 3] -> grid coordinates in [-1, 1]³ (inside the box)."""
+        return (points - self.center) / self.config.radius
+
+    def _features(self, x: torch.Tensor) -> torch.Tensor:
+        grid = x.reshape(1, -1, 1, 1, 3)  # grid_sample wants [1, D, H, W, 3] sample positions
+        feats = [F.grid_sample(g, grid, mode="bilinear", padding_mode="border",
+                               align_corners=True).reshape(g.shape[1], -1) for g in self.grids]
+        return torch.cat(feats, dim=0).transpose(0, 1)  # [n, features · levels]
+
+    def _density(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.density_net(self._features(x))
+        inside = (x.abs() <= 1.0).all(dim=-1).to(h.dtype)
+        # exp with a clamp: a trunc_exp-like activation that exports as plain Exp
+        sigma = torch.exp(torch.clamp(h[:, 0].float() - 1.0, max=15.0)) * inside
+        return sigma, h[:, 1:]
+
+    def density(self, points: torch.Tensor) -> torch.Tensor:
+        """σ [n] at world points [n, 3]."""
+        return self._density(self.normalise(points))[0]
+
+    def forward_raw(self, points: torch.Tensor, directions: torch.Tensor):
+        x = self.normalise(points)
+        sigma, geo = self._density(x)
+        unit = directions / torch.linalg.vector_norm(directions, dim=-1, keepdim=True)
+        h = torch.cat((geo, positional_encoding(unit, self.config.dir_frequencies).to(geo.dtype)),
+                      dim=-1)
+        rgb = torch.sigmoid(self.color_net(h).float())
+        return rgb, sigma
+
+    forward = forward_raw
+
+    # -- occupancy --------------------------------------------------------------------
+    def occupied(self, points: torch.Tensor) -> torch.Tensor:
+        """bool [...] for world points [..., 3]: inside the box and in an occupied cell."""
+        G = self.config.occupancy_resolution
+        x = self.normalise(points)
+        inside = (x.abs() <= 1.0).all(dim=-1)
+        cell = ((x + 1.0) * (0.5 * G)).long().clamp(0, G - 1)
+        return inside & self.occupancy[cell[..., 0], cell[..., 1], cell[..., 2]]
+
+    @torch.no_grad()
+    def update_occupancy(self, threshold: float, decay: float = 0.95,
+                         generator: torch.Generator | None = None, chunk: int = 2**17) -> float:
+        """Re-estimate σ at one random point per cell; keep max(decayed EMA, new); threshold.
+
+        Returns the occupied fraction.
+        """
+        G = self.config.occupancy_resolution
+        idx = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        jitter = torch.rand(idx.shape, generator=generator)
+        x = (idx + jitter) / G * 2.0 - 1.0
+        points = x * self.config.radius + self.center
+        sigma = torch.cat([self.density(p) for p in points.split(chunk)])
+        self.occupancy_density.copy_(torch.maximum(self.occupancy_density * decay,
+                                                   sigma.reshape(G, G, G)))
+        occupied = self.occupancy_density > threshold
+        # dilate by one cell so surfaces between cell centres are not clipped
+        occupied = F.max_pool3d(occupied[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+        hull = getattr(self, "hull", None)
+        self.occupancy.copy_(occupied if hull is None else occupied & hull)
+        return float(self.occupancy.float().mean())
+
+
+def render_rays(field: FastField, origins, directions, near, far, n_samples, perturb=False,
+                generator=None, use_occupancy=True, autocast=None, intermediates=True):
+    """Volume-render rays through the field, evaluating only samples in occupied cells.
+
+    origins, directions: [n_rays, 3] (directions not normalised). Samples are the handout's
+    stratified depths (jittered when `perturb`). Skipped samples have σ = 0 by construction of
+    the occupancy grid, so they contribute nothing; compositing runs on the packed occupied
+    samples only — the same sums as `volumetric_rendering` (T_i = exp(−Σ_{j<i} σ_j δ_j),
+    δ_N = 1e9), with the per-ray exclusive sum done in float64 so the packed layout loses
+    no precision (agreement with the dense reference: ~1e-6, see tests).
+    Returns a RenderResult with rgb [n_rays, 3], depth and opacity [n_rays]; weights,
+    transmittance and alpha are dense [n_rays, n_samples] (None with intermediates=False,
+    which training uses: building them costs more than the compositing itself).
+    """
+    import contextlib
+
+    from train.rendering import LAST_DELTA, RenderResult
+    from train.sampling import stratified_sampling
+
+    n_rays = origins.shape[0]
+    points, depths = stratified_sampling(origins, directions, near, far, n_samples,
+                                         perturb=perturb, generator=generator)
+    if use_occupancy:
+        ray_index, sample_index = torch.nonzero(field.occupied(points), as_tuple=True)
+    else:
+        ray_index, sample_index = torch.nonzero(torch.ones(depths.shape, dtype=torch.bool),
+                                                as_tuple=True)
+    t = depths[ray_index, sample_index]
+    is_last = sample_index == n_samples - 1
+    t_next = depths[ray_index, torch.clamp(sample_index + 1, max=n_samples - 1)]
+    deltas = torch.where(is_last, torch.full_like(t, LAST_DELTA), t_next - t)
+
+    ctx = autocast if autocast is not None else contextlib.nullcontext()
+    with ctx:
+        rgb, sigma = field.forward_raw(points[ray_index, sample_index], directions[ray_index])
+    rgb, sigma = rgb.float(), torch.relu(sigma.float())
+    tau = sigma * deltas
+    alpha = 1.0 - torch.exp(-tau)
+    # exclusive optical depth within each ray; nothing follows the last sample, so its 1e9
+    # never enters a later sample's sum
+    tau_chain = torch.where(is_last, torch.zeros_like(tau), tau).double()
+    inclusive = torch.cumsum(tau_chain, 0)
+    per_ray = torch.zeros(n_rays, dtype=torch.float64).index_add_(0, ray_index, tau_chain)
+    before_ray = torch.cumsum(per_ray, 0) - per_ray
+    exclusive = (inclusive - tau_chain - before_ray[ray_index]).clamp_min(0.0)
+    transmittance = torch.exp(-exclusive).float()
+    weights = transmittance * alpha
+
+    out_rgb = torch.zeros(n_rays, 3).index_add(0, ray_index, weights[:, None] * rgb)
+    out_depth = torch.zeros(n_rays).index_add(0, ray_index, weights * t)
+    out_opacity = torch.zeros(n_rays).index_add(0, ray_index, weights)
+
+    if not intermediates:
+        return RenderResult(rgb=out_rgb, depth=out_depth, opacity=out_opacity, weights=None,
+                            transmittance=None, alpha=None)
+
+    def dense(values, fill):
+        full = torch.full((n_rays, n_samples), fill, dtype=values.dtype)
+        return full.index_put((ray_index, sample_index), values.detach())
+
+    # dense intermediates for inspection (skipped samples: α = 0, w = 0); no grad through them
+    dense_alpha = dense(alpha, 0.0)
+    dense_transmittance = torch.cumprod(torch.cat(
+        (torch.ones(n_rays, 1), 1.0 - dense_alpha[:, :-1]), dim=-1), dim=-1)
+    return RenderResult(rgb=out_rgb, depth=out_depth, opacity=out_opacity,
+                        weights=dense(weights, 0.0), transmittance=dense_transmittance,
+                        alpha=dense_alpha)
+
+
+@torch.no_grad()
+def foreground_mask(images, background=(0.0, 0.0, 0.0), tolerance: float = 2.0 / 255.0,
+                    dilate_pixels: int = 2) -> torch.Tensor | None:
+    """bool [N, H, W]: pixels that differ from the uniform background (dilated), or None when
+    the views show (almost) no uniform background (< 5% of pixels) and no mask makes sense."""
+    images = torch.as_tensor(images, dtype=torch.float32)
+    bg = torch.as_tensor(background, dtype=torch.float32)
+    is_bg = (images - bg).abs().amax(dim=-1) <= tolerance  # [N, H, W]
+    if is_bg.float().mean() < 0.05:
+        return None
+    k = 2 * dilate_pixels + 1
+    return F.max_pool2d((~is_bg).float()[:, None], k, stride=1, padding=dilate_pixels)[:, 0] > 0
+
+
+@torch.no_grad()
+def carve_occupancy(field: FastField, images, poses, intrinsics, background=(0.0, 0.0, 0.0),
+                    tolerance: float = 2.0 / 255.0, dilate_pixels: int = 2) -> float | None:
+    """Visual-hull initialisation: clear every cell some training view sees as background.
+
+    images [N, H, W, 3] (numpy or torch), poses [N, 4, 4] OpenCV c2w, intrinsics [3, 3].
+    A pixel is background when all channels are within `tolerance` of `background`; each
+    view's foreground mask is dilated by `dilate_pixels` first (a cell covers ~2 pixels at
+    100 px), and the carved grid is dilated by one cell, so the hull stays conservative.
+    Scenes whose views show (almost) no uniform background are left alone (returns None).
+    Returns the occupied fraction.
+    """
+    poses = torch.as_tensor(poses, dtype=torch.float32)
+    K = torch.as_tensor(intrinsics, dtype=torch.float32)
+    foreground = foreground_mask(images, background, tolerance, dilate_pixels)
+    if foreground is None:
+        return None
+    N, H, W = foreground.shape
+
+    G = field.config.occupancy_resolution
+    idx = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    centres = ((idx + 0.5) / G * 2.0 - 1.0) * field.config.radius + field.center  # [G³, 3]
+    keep = torch.ones(centres.shape[0], dtype=torch.bool)
+    for view in range(N):
+        rotation, t = poses[view, :3, :3], poses[view, :3, 3]
+        cam = (centres - t) @ rotation  # world -> camera: Rᵀ (x − t)
+        z = cam[:, 2]
+        u = torch.round(K[0, 0] * cam[:, 0] / z.clamp(min=1e-6) + K[0, 2]).long()
+        v = torch.round(K[1, 1] * cam[:, 1] / z.clamp(min=1e-6) + K[1, 2]).long()
+        visible = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        seen_empty = torch.zeros_like(keep)
+        seen_empty[visible] = ~foreground[view, v[visible], u[visible]]
+        keep &= ~seen_empty
+    hull = keep.reshape(G, G, G)
+    hull = F.max_pool3d(hull[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+    field.occupancy.copy_(hull & field.occupancy)
+    field.register_buffer("hull", hull.clone(), persistent=False)
+    return float(field.occupancy.float().mean())
