@@ -267,6 +267,31 @@ def _run_make_scene(args) -> int:
     return 0
 
 
+def _add_demo_parser(sub) -> None:
+    p = sub.add_parser(
+        "demo", help="train the fast preset on the procedural scene, export, and view it",
+        description="What `make demo` runs: a timed fast-preset fit of the built-in scene, "
+        "ONNX export, then the viewer (or a turntable GIF when there is no display).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--out", type=Path, default=Path("demo_out"))
+    p.add_argument("--seconds", type=float, default=120.0, help="training time budget")
+    p.add_argument("--size", type=_positive_int("--size"), default=100)
+    p.add_argument("--frames", type=_positive_int("--frames"), default=36,
+                   help="turntable frames when there is no display")
+    p.add_argument("--no-window", action="store_true", help="never open a window")
+    p.set_defaults(run=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from train.demo import run_demo
+
+    if not args.seconds > 0:
+        raise UserError(f"--seconds must be > 0, got {args.seconds}")
+    return run_demo(args.out, seconds=args.seconds, size=args.size,
+                    window=False if args.no_window else None, frames=args.frames)
+
+
 # ---------------------------------------------------------------------------- main
 
 
@@ -280,6 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_parser(sub)
     _add_render_parser(sub)
     _add_make_scene_parser(sub)
+    _add_demo_parser(sub)
     return parser
 
 

@@ -1,0 +1,55 @@
+"""`nerf-train demo` (what `make demo` runs): train → export → look at it, in about 3 minutes.
+
+Fits the fast preset on the built-in procedural scene for a fixed time budget, exports the
+model to ONNX, and then opens the viewer when a display is available, or writes a turntable
+GIF (headless) and says where it is.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from export.files import UserError, ensure_dir
+
+
+def run_demo(out: Path, seconds: float = 120.0, size: int = 100, window: bool | None = None,
+             frames: int = 36) -> int:
+    from export.onnx_export import export_checkpoint
+    from train.data import load_scene
+    from train.fit_scene import train_scene, write_scene_outputs
+    from train.presets import get_preset
+
+    out = ensure_dir(out)
+    scene = load_scene("procedural", size=size)
+    preset = get_preset("fast")
+    print(f"[1/3] training the fast preset on the procedural scene ({scene.n_views} views, "
+          f"{size}×{size}) for {seconds:.0f} s")
+    result = train_scene(scene, preset, out_dir=out, time_budget=seconds)
+    write_scene_outputs(result, scene, None, out)
+    print(f"      held-out PSNR {result.test_psnr:.2f} dB after {result.iteration} iterations "
+          f"-> {out / 'test_view.png'}")
+
+    model_path = out / "model.onnx"
+    print(f"[2/3] exporting to {model_path}")
+    export_checkpoint(out / "checkpoint.pt", model_path)
+
+    if window is None:
+        window = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    viewer = [sys.executable, "-m", "viewer", str(model_path)]
+    if window:
+        print("[3/3] opening the viewer (drag to orbit, scroll to zoom, Esc to quit)")
+        code = subprocess.call(viewer)
+        if code == 0:
+            return 0
+        print("      the window could not open; writing a turntable instead")
+    gif = out / "orbit.gif"
+    print(f"[3/3] no display: rendering a {frames}-frame turntable headless")
+    code = subprocess.call(viewer + ["--headless", "--turntable", str(frames), "--out", str(gif)])
+    if code != 0:
+        raise UserError(f"the headless viewer failed (exit {code}); the model is at {model_path}")
+    print(f"\ndone: look at {gif} (and {out / 'test_view.png'}); open the model with\n"
+          f"  nerf-view {model_path}")
+    return 0
