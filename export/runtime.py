@@ -1,0 +1,279 @@
+"""Open a nerf-onnx `model.onnx` and run it with onnxruntime — torch-free.
+
+The viewer's only way into a model: numpy and onnxruntime (imported on first use), nothing
+from `train/`. The file contract (graph inputs/outputs, metadata keys) is written down in
+`export/onnx_export.py`'s docstring; the constants below are its machine-readable half, and the
+exporter imports them from here so that the two sides cannot drift apart.
+
+    model = open_model("model.onnx")            # validates the metadata, builds the session
+    rgb, sigma = model.run(points, directions)   # [n, 3], [n] float32, chunked
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from export.files import UserError
+
+FORMAT_VERSION = 1
+"""`nerf_onnx_format` this reader understands; bump it when the contract changes."""
+
+IMAGE_KIND = "image"
+SCENE_KINDS: tuple[str, ...] = ("nerf", "fast")
+"""Scene kinds share one graph signature (points, directions -> rgb, sigma). Every scene kind of
+`train.checkpoint.MODEL_KINDS` must be listed here (a test checks); nothing else in export/ or
+in this reader changes for a new scene kind."""
+
+IMAGE_INPUTS, IMAGE_OUTPUTS = ("coords",), ("rgb",)
+SCENE_INPUTS, SCENE_OUTPUTS = ("points", "directions"), ("rgb", "sigma")
+
+COMMON_KEYS = ("nerf_onnx_format", "kind", "model_config", "encoding", "height", "width",
+               "producer", "opset")
+SCENE_KEYS = COMMON_KEYS + ("near", "far", "n_samples", "intrinsics", "poses", "scene_center",
+                            "scene_radius", "background", "test_psnr")
+IMAGE_KEYS = COMMON_KEYS + ("image_size", "psnr")
+
+DEFAULT_CHUNK = 65536
+
+PROVIDERS = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+    "rocm": "ROCMExecutionProvider",
+    "openvino": "OpenVINOExecutionProvider",
+    "dml": "DmlExecutionProvider",
+    "coreml": "CoreMLExecutionProvider",
+}
+"""Short names accepted for `provider`; a full onnxruntime provider name works too."""
+
+# shape checks on the metadata the viewer indexes into: key -> shape (None = any length)
+_SHAPES = {
+    "intrinsics": (3, 3),
+    "poses": (None, 4, 4),
+    "scene_center": (3,),
+    "background": (3,),
+    "image_size": (2,),
+}
+
+
+def _onnxruntime():
+    try:
+        import onnxruntime
+    except ImportError as error:
+        raise UserError(f"running ONNX models needs onnxruntime: pip install onnxruntime "
+                        f"({error})") from None
+    return onnxruntime
+
+
+def _decode(path: Path, props: dict[str, str]) -> dict:
+    """JSON-decode every value and validate the contract; UserError naming `path` if broken."""
+    if "nerf_onnx_format" not in props:
+        raise UserError(f"{path}: not a nerf-onnx model (no nerf_onnx_format metadata)")
+    metadata = {}
+    for key, text in props.items():
+        try:
+            metadata[key] = json.loads(text)
+        except json.JSONDecodeError:
+            if key in SCENE_KEYS or key in IMAGE_KEYS:
+                raise UserError(f"{path}: metadata {key!r} is not JSON ({text[:40]!r})") from None
+            metadata[key] = text  # someone else's property: keep it as text
+    version = metadata["nerf_onnx_format"]
+    if version != FORMAT_VERSION:
+        raise UserError(f"{path}: nerf_onnx_format {version!r} is not supported by this reader "
+                        f"(it reads {FORMAT_VERSION})")
+    kind = metadata.get("kind")
+    if kind != IMAGE_KIND and kind not in SCENE_KINDS:
+        known = ", ".join((IMAGE_KIND, *SCENE_KINDS))
+        raise UserError(f"{path}: unknown model kind {kind!r} (known: {known})")
+    required = IMAGE_KEYS if kind == IMAGE_KIND else SCENE_KEYS
+    missing = [key for key in required if key not in metadata]
+    if missing:
+        raise UserError(f"{path}: nerf-onnx metadata lacks {', '.join(missing)}")
+    for key, shape in _SHAPES.items():
+        if key in metadata and not _has_shape(metadata[key], shape):
+            raise UserError(f"{path}: metadata {key!r} should have shape "
+                            f"{'×'.join(str(s or 'N') for s in shape)}")
+    return metadata
+
+
+def _has_shape(value, shape: tuple) -> bool:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    if array.ndim != len(shape):
+        return False  # also rejects poses == [] (shape (0,)): a scene needs a camera
+    return all(want is None or want == got for want, got in zip(shape, array.shape))
+
+
+def _session(path: Path, providers: list[str], options):
+    ort = _onnxruntime()
+    if not path.is_file():
+        raise UserError(f"{path}: no such model file")
+    try:
+        return ort.InferenceSession(str(path), sess_options=options, providers=providers)
+    except Exception as error:  # ORT raises its own Fail/InvalidProtobuf/... types
+        reason = str(error).splitlines()[0][-120:] if str(error) else type(error).__name__
+        raise UserError(f"{path}: not a readable ONNX model ({reason})") from None
+
+
+def read_metadata(path: str | os.PathLike) -> dict:
+    """The decoded `metadata_props` of a nerf-onnx file (every value JSON-decoded).
+
+    Validates: the file exists, is ONNX, carries nerf_onnx_format (this reader's version),
+    a known kind and every key that kind requires. UserError (one line naming the file) if not.
+    """
+    ort = _onnxruntime()
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    session = _session(Path(path), ["CPUExecutionProvider"], options)
+    return _decode(Path(path), session.get_modelmeta().custom_metadata_map)
+
+
+def resolve_providers(provider: str = "cpu") -> list[str]:
+    """onnxruntime provider list for a short name ("cpu", "cuda", ...) or a full provider name.
+
+    A provider this onnxruntime build lacks falls back to CPU with a RuntimeWarning; GPU
+    providers keep CPU behind them for the ops they do not implement.
+    """
+    cpu = PROVIDERS["cpu"]
+    name = PROVIDERS.get(provider.lower(), provider)
+    if name not in PROVIDERS.values() and not name.endswith("ExecutionProvider"):
+        raise UserError(f"unknown provider {provider!r} (choose from {', '.join(PROVIDERS)} "
+                        "or a full onnxruntime provider name)")
+    available = _onnxruntime().get_available_providers()
+    if name not in available:
+        warnings.warn(f"onnxruntime provider {name} is not available here "
+                      f"(available: {', '.join(available)}); using {cpu}", RuntimeWarning,
+                      stacklevel=3)
+        return [cpu]
+    return [name] if name == cpu else [name, cpu]
+
+
+def default_threads() -> int:
+    """CPU cores this process may use (the affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+def _rows(array, width: int, name: str) -> np.ndarray:
+    """[n, width] float32, C-contiguous (what the session wants), or ValueError naming `name`."""
+    array = np.ascontiguousarray(array, dtype=np.float32)
+    if array.ndim != 2 or array.shape[1] != width:
+        raise ValueError(f"{name} must have shape [n, {width}], got {list(array.shape)}")
+    return array
+
+
+class OnnxModel:
+    """An opened nerf-onnx model: its metadata and an onnxruntime session.
+
+    Attributes: path, metadata (decoded dict), kind, is_image, session, providers (in use).
+    """
+
+    def __init__(self, path: Path, session, metadata: dict):
+        self.path = path
+        self.session = session
+        self.metadata = metadata
+        self.kind: str = metadata["kind"]
+        self.is_image = self.kind == IMAGE_KIND
+        self.providers: list[str] = session.get_providers()
+        inputs = tuple(node.name for node in session.get_inputs())
+        outputs = tuple(node.name for node in session.get_outputs())
+        want = (IMAGE_INPUTS, IMAGE_OUTPUTS) if self.is_image else (SCENE_INPUTS, SCENE_OUTPUTS)
+        if (inputs, outputs) != want:
+            raise UserError(f"{path}: graph {inputs} -> {outputs} does not match kind "
+                            f"{self.kind!r} (expected {want[0]} -> {want[1]})")
+
+    def __repr__(self) -> str:
+        return f"OnnxModel({str(self.path)!r}, kind={self.kind!r}, providers={self.providers})"
+
+    def _need(self, image: bool, method: str) -> None:
+        if self.is_image != image:
+            other = "run_coords" if self.is_image else "run_chunk/run"
+            raise TypeError(f"{method}() does not apply to kind {self.kind!r}; use {other}()")
+
+    def run_chunk(self, points, directions) -> tuple[np.ndarray, np.ndarray]:
+        """One session call. points, directions: [n, 3] (directions raw, any length).
+
+        Returns rgb [n, 3] float32 in (0, 1) and sigma [n] float32 raw density (no ReLU).
+        """
+        self._need(False, "run_chunk")
+        points = _rows(points, 3, "points")
+        directions = _rows(directions, 3, "directions")
+        if len(points) != len(directions):
+            raise ValueError(f"points ({len(points)}) and directions ({len(directions)}) "
+                             "must have the same number of rows")
+        if len(points) == 0:  # the graph's n starts at 1
+            return np.zeros((0, 3), np.float32), np.zeros((0,), np.float32)
+        rgb, sigma = self.session.run(SCENE_OUTPUTS, {"points": points, "directions": directions})
+        return rgb, sigma.reshape(-1)
+
+    def run(self, points, directions, chunk: int = DEFAULT_CHUNK) -> tuple[np.ndarray, np.ndarray]:
+        """`run_chunk` over consecutive chunks of at most `chunk` rows (the last one may be short).
+
+        points, directions: [n, 3]. Returns rgb [n, 3] and sigma [n], float32.
+        """
+        self._need(False, "run")
+        points = _rows(points, 3, "points")
+        directions = _rows(directions, 3, "directions")
+        _check_chunk(chunk)
+        n = len(points)
+        rgb = np.empty((n, 3), np.float32)
+        sigma = np.empty((n,), np.float32)
+        for start in range(0, n, chunk):
+            stop = min(start + chunk, n)
+            rgb[start:stop], sigma[start:stop] = self.run_chunk(points[start:stop],
+                                                                directions[start:stop])
+        return rgb, sigma
+
+    def run_coords(self, coords) -> np.ndarray:
+        """Image models: coords [n, 2] in [0, 1] (x along the width, y along the height)
+        -> rgb [n, 3] float32."""
+        self._need(True, "run_coords")
+        coords = _rows(coords, 2, "coords")
+        if len(coords) == 0:
+            return np.zeros((0, 3), np.float32)
+        return self.session.run(IMAGE_OUTPUTS, {"coords": coords})[0]
+
+    def run_coords_chunked(self, coords, chunk: int = DEFAULT_CHUNK) -> np.ndarray:
+        """`run_coords` over chunks of at most `chunk` rows. coords [n, 2] -> rgb [n, 3]."""
+        self._need(True, "run_coords_chunked")
+        coords = _rows(coords, 2, "coords")
+        _check_chunk(chunk)
+        rgb = np.empty((len(coords), 3), np.float32)
+        for start in range(0, len(coords), chunk):
+            rgb[start:start + chunk] = self.run_coords(coords[start:start + chunk])
+        return rgb
+
+
+def _check_chunk(chunk: int) -> None:
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+
+
+def open_model(path: str | os.PathLike, provider: str = "cpu",
+               threads: int | None = None) -> OnnxModel:
+    """Validate a nerf-onnx file and build its session.
+
+    provider: "cpu" (default), "cuda", ... (see PROVIDERS); unavailable ones fall back to CPU
+    with a warning. threads: intra-op threads, default every core this process may use.
+    Graph optimisation is ORT_ENABLE_ALL (fuses Gemm+activation, folds the encoding's constants).
+    """
+    ort = _onnxruntime()
+    path = Path(path)
+    if threads is not None and (int(threads) != threads or threads < 1):
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.intra_op_num_threads = threads or default_threads()
+    options.inter_op_num_threads = 1  # one chain of Gemms: nothing to run side by side
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    session = _session(path, resolve_providers(provider), options)
+    metadata = _decode(path, session.get_modelmeta().custom_metadata_map)
+    return OnnxModel(path, session, metadata)
