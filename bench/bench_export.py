@@ -4,8 +4,8 @@
 
 The handout's NeRF MLP (default NerfConfig, fp32, untrained weights: throughput does not depend
 on their values) is exported once with `export.onnx_export.export_model`; then each chunk size
-is fed to both backends: one warm-up call, then `--repeats` timed calls; samples/s is the chunk
-size over the median call time. Both backends get the same threads (`--threads`, default every
+is fed to both backends in turn: one warm-up call, then `--repeats` timed calls; samples/s is
+the chunk size over the median call time. Both backends get the same threads (`--threads`, default every
 usable core) and the same inputs (points in the scene box, raw directions), and the table also
 gives their largest |Δ| on that chunk. Prints the machine, then a markdown table.
 """
@@ -35,7 +35,12 @@ RENDER_CONFIG = {  # only the metadata needs it: a lego-like camera
 
 
 def seconds_per_call(call, repeats: int) -> float:
-    call()  # warm-up: allocations, kernel selection, ORT's first-run planning
+    """Median seconds of `repeats` calls after one warm-up call (allocations, kernel choice,
+    ORT's first-run planning). Timed in blocks, one backend at a time, with a pause before
+    each block: ORT's worker threads spin for a while after a run, and interleaved torch
+    calls measured 2× slower at 4096 rows for it."""
+    time.sleep(0.5)
+    call()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
