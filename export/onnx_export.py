@@ -273,6 +273,25 @@ def graph_opset(proto) -> int:
     return next(entry.version for entry in proto.opset_import if entry.domain in ("", "ai.onnx"))
 
 
+def occupancy_metadata(model: nn.Module) -> dict | None:
+    """The model's occupancy bitfield for the viewer (fast field), or None.
+
+    {"resolution": G, "center": [3], "radius": r, "bits": base64 of np.packbits of the
+    [G, G, G] bool grid in C order, indexed [x cell, y cell, z cell]} — cell index
+    floor((p − center)/radius + 1) · G/2, as `train.fast.FastField.occupied` computes it.
+    """
+    grid = getattr(model, "occupancy", None)
+    if grid is None:
+        return None
+    import base64
+
+    bits = np.packbits(grid.detach().cpu().numpy().astype(bool).reshape(-1))
+    return {"resolution": int(grid.shape[0]),
+            "center": [float(c) for c in model.config.center],
+            "radius": float(model.config.radius),
+            "bits": base64.b64encode(bits.tobytes()).decode("ascii")}
+
+
 def export_model(
     model: nn.Module,
     kind: str,
@@ -296,6 +315,9 @@ def export_model(
                         f"e.g. {out_path / 'model.onnx'}")
     metadata = build_metadata(kind, model.config.to_dict(), render_config, metrics,
                               iteration=iteration, source=source)
+    occupancy = occupancy_metadata(model)
+    if occupancy is not None:
+        metadata["occupancy"] = occupancy
     try:
         with atomic_path(out_path) as tmp:
             proto = export_graph(model, kind, opset)

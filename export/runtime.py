@@ -277,3 +277,42 @@ def open_model(path: str | os.PathLike, provider: str = "cpu",
     session = _session(path, resolve_providers(provider), options)
     metadata = _decode(path, session.get_modelmeta().custom_metadata_map)
     return OnnxModel(path, session, metadata)
+
+
+class OccupancyGrid:
+    """The occupancy bitfield a fast-field model carries in its metadata (torch-free).
+
+    grid: bool [G, G, G] indexed [x cell, y cell, z cell] over the box center ± radius.
+    """
+
+    def __init__(self, grid: np.ndarray, center, radius: float):
+        self.grid = np.asarray(grid, dtype=bool)
+        self.center = np.asarray(center, dtype=np.float32)
+        self.radius = float(radius)
+
+    @classmethod
+    def from_metadata(cls, metadata: dict, source: str = "model") -> "OccupancyGrid | None":
+        entry = metadata.get("occupancy")
+        if entry is None:
+            return None
+        import base64
+
+        try:
+            G = int(entry["resolution"])
+            bits = np.frombuffer(base64.b64decode(entry["bits"]), dtype=np.uint8)
+            grid = np.unpackbits(bits)[: G**3].reshape(G, G, G).astype(bool)
+            return cls(grid, entry["center"], entry["radius"])
+        except (KeyError, ValueError, TypeError) as error:
+            raise UserError(f"{source}: malformed 'occupancy' metadata ({error})") from None
+
+    @property
+    def fraction(self) -> float:
+        return float(self.grid.mean())
+
+    def occupied(self, points: np.ndarray) -> np.ndarray:
+        """bool [...] for points [..., 3]: inside the box and in an occupied cell."""
+        G = self.grid.shape[0]
+        x = (np.asarray(points, dtype=np.float32) - self.center) / np.float32(self.radius)
+        inside = (np.abs(x) <= 1.0).all(axis=-1)
+        cell = np.clip(((x + 1.0) * (0.5 * G)).astype(np.int64), 0, G - 1)
+        return inside & self.grid[cell[..., 0], cell[..., 1], cell[..., 2]]

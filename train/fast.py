@@ -140,8 +140,24 @@ class FastField(nn.Module):
         return float(self.occupancy.float().mean())
 
 
+def _exclusive_transmittance(tau, is_last, ray_index, n_rays):
+    """T_i = exp(−Σ_{j<i} τ_j) within each ray, for packed samples sorted by ray.
+
+    tau, is_last, ray_index: [n_packed]. Nothing follows a ray's last sample, so its τ
+    (with δ_N = 1e9) never enters a later sum; the running sums are float64 so that
+    subtracting the totals of the rays before loses no precision.
+    """
+    chain = torch.where(is_last, torch.zeros_like(tau), tau).double()
+    inclusive = torch.cumsum(chain, 0)
+    per_ray = torch.zeros(n_rays, dtype=torch.float64).index_add_(0, ray_index, chain)
+    before_ray = torch.cumsum(per_ray, 0) - per_ray
+    exclusive = (inclusive - chain - before_ray[ray_index]).clamp_min(0.0)
+    return torch.exp(-exclusive).float()
+
+
 def render_rays(field: FastField, origins, directions, near, far, n_samples, perturb=False,
-                generator=None, use_occupancy=True, autocast=None, intermediates=True):
+                generator=None, use_occupancy=True, autocast=None, intermediates=True,
+                prune_below: float | None = None):
     """Volume-render rays through the field, evaluating only samples in occupied cells.
 
     origins, directions: [n_rays, 3] (directions not normalised). Samples are the handout's
@@ -153,6 +169,7 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
     Returns a RenderResult with rgb [n_rays, 3], depth and opacity [n_rays]; weights,
     transmittance and alpha are dense [n_rays, n_samples] (None with intermediates=False,
     which training uses: building them costs more than the compositing itself).
+    prune_below: skip samples whose transmittance (from a density-only probe) is below this.
     """
     import contextlib
 
@@ -173,19 +190,22 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
     deltas = torch.where(is_last, torch.full_like(t, LAST_DELTA), t_next - t)
 
     ctx = autocast if autocast is not None else contextlib.nullcontext()
+    if prune_below is not None:
+        # early ray termination for training: a cheap density-only pass without grad finds
+        # the samples hidden behind the surface (T < prune_below); they would add less than
+        # prune_below to the colour, so only the rest go through the full field with grad.
+        with torch.no_grad(), ctx:
+            sigma_probe = torch.relu(field.density(points[ray_index, sample_index]).float())
+        visible = _exclusive_transmittance(sigma_probe * deltas, is_last, ray_index,
+                                           n_rays) >= prune_below
+        ray_index, sample_index = ray_index[visible], sample_index[visible]
+        t, deltas, is_last = t[visible], deltas[visible], is_last[visible]
     with ctx:
         rgb, sigma = field.forward_raw(points[ray_index, sample_index], directions[ray_index])
     rgb, sigma = rgb.float(), torch.relu(sigma.float())
     tau = sigma * deltas
     alpha = 1.0 - torch.exp(-tau)
-    # exclusive optical depth within each ray; nothing follows the last sample, so its 1e9
-    # never enters a later sample's sum
-    tau_chain = torch.where(is_last, torch.zeros_like(tau), tau).double()
-    inclusive = torch.cumsum(tau_chain, 0)
-    per_ray = torch.zeros(n_rays, dtype=torch.float64).index_add_(0, ray_index, tau_chain)
-    before_ray = torch.cumsum(per_ray, 0) - per_ray
-    exclusive = (inclusive - tau_chain - before_ray[ray_index]).clamp_min(0.0)
-    transmittance = torch.exp(-exclusive).float()
+    transmittance = _exclusive_transmittance(tau, is_last, ray_index, n_rays)
     weights = transmittance * alpha
 
     out_rgb = torch.zeros(n_rays, 3).index_add(0, ray_index, weights[:, None] * rgb)

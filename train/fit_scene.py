@@ -226,7 +226,7 @@ def train_scene(
             result = render_rays(model, all_origins[index], all_dirs[index], near, far,
                                  preset.n_samples, perturb=preset.perturb, generator=generator,
                                  autocast=autocast(preset.precision, device),
-                                 intermediates=False)
+                                 intermediates=False, prune_below=preset.prune_below)
             prediction, target = result.rgb, all_rgb[index]
         else:
             prediction, target = _ray_batch_step(model, preset, all_rgb, all_origins, all_dirs,

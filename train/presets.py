@@ -42,6 +42,9 @@ class ScenePreset:
     """...after this many iterations (until then only the visual hull prunes)."""
     occupancy_alpha: float = 0.01
     """A cell stays occupied while σ·δ (δ = (far − near)/n_samples) exceeds this."""
+    prune_below: float | None = None
+    """Fast field: skip training samples whose transmittance is below this (early ray
+    termination found by a density-only pass); None evaluates every occupied sample."""
 
     def validate(self) -> None:
         checks = {
@@ -73,7 +76,7 @@ PRESETS: dict[str, ScenePreset] = {
     # (visual hull ∧ density) reach the network. Meant to be run with --time-budget.
     "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=1e-2,
                         n_samples=128, rays_per_batch=4096, perturb=True, eval_every=500,
-                        lr_decay=0.1),
+                        lr_decay=0.1, precision="bf16", prune_below=1e-3),
 }
 
 

@@ -378,6 +378,7 @@ class AppOptions:
     chunk: int = DEFAULT_CHUNK
     samples: int | None = None
     block_samples: int = DEFAULT_BLOCK_SAMPLES
+    early_stop: float | None = 1e-3
     screenshot_dir: Path = Path(".")
     max_frames: int | None = None
     azimuth: float | None = None
@@ -501,10 +502,13 @@ class App:
             self.samples_per_pixel = 1
             default_scale = 1.0
         else:
-            from viewer.pipeline import GpuStage, ScenePipeline, onnx_infer, orbit_camera
+            from viewer.pipeline import (GpuStage, ScenePipeline, onnx_infer, orbit_camera,
+                                         scene_infer)
 
             self.pipeline = ScenePipeline(self.metadata, onnx_infer(self.model, self.options.chunk),
                                           self.options.samples, self.options.block_samples)
+            self.pipeline.infer = scene_infer(self.model, self.options.chunk,
+                                              self.pipeline.depths, self.options.early_stop)
             self.gpu = GpuStage(self.ctx)
             camera = orbit_camera(self.metadata)  # R returns to the first training pose
             if self.options.radius is not None:

@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"samples per onnxruntime call (default {DEFAULT_CHUNK})")
     p.add_argument("--block", type=_positive(int, "--block"), default=DEFAULT_BLOCK_SAMPLES,
                    help=f"samples per pipeline block (default {DEFAULT_BLOCK_SAMPLES})")
+    p.add_argument("--early-stop", type=float, default=None, metavar="T",
+                   help="stop a ray once its transmittance < T (colour error < T); "
+                        "default: off headless (exact), 1e-3 in the window; 0 = off")
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime provider: cpu (default), cuda, ...")
     p.add_argument("--threads", type=_positive(int, "--threads"),
@@ -135,7 +138,9 @@ def _headless(args, model, poses: dict | None) -> None:
                             "--poses and --turntable need a scene model")
         headless.render_image_file(model, args.out, args.width, args.height, args.chunk)
         return
-    settings = RenderSettings(args.chunk, args.samples, args.block)
+    if args.early_stop is not None and not 0 <= args.early_stop < 1:
+        raise UserError(f"--early-stop must be in [0, 1), got {args.early_stop}")
+    settings = RenderSettings(args.chunk, args.samples, args.block, args.early_stop or None)
     if args.poses:
         headless.render_poses(model, poses, args.out, args.width, args.height, settings,
                               progress=not args.quiet)
@@ -192,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     options = AppOptions(width=args.width, height=args.height, chunk=args.chunk,
                          samples=args.samples, block_samples=args.block,
                          screenshot_dir=args.screenshot_dir, max_frames=args.max_frames,
-                         azimuth=args.azimuth, elevation=args.elevation, radius=args.radius)
+                         azimuth=args.azimuth, elevation=args.elevation, radius=args.radius,
+                         early_stop=1e-3 if args.early_stop is None else (args.early_stop or None))
     stats = run_app(model, options, script)
     print(f"nerf-view: {stats.frames} frames rendered; last title: {stats.title}")
     if stats.errors:  # they were shown in the title; repeat them where a log can see them

@@ -18,7 +18,7 @@ import numpy as np
 
 from export.files import UserError, atomic_path, ensure_dir
 from viewer.pipeline import (DEFAULT_BLOCK_SAMPLES, DEFAULT_CHUNK, Frame, GpuStage,
-                             ScenePipeline, depth_image, onnx_infer, orbit_camera, render_frame,
+                             ScenePipeline, depth_image, onnx_infer, orbit_camera, render_frame, scene_infer,
                              to_uint8, view_intrinsics)
 
 VIEWS = ("rgb", "depth", "opacity")
@@ -153,6 +153,8 @@ class RenderSettings:
     chunk: int = DEFAULT_CHUNK
     samples: int | None = None
     block_samples: int = DEFAULT_BLOCK_SAMPLES
+    early_stop: float | None = None
+    """Stop evaluating a ray once its transmittance is below this (None: exact render)."""
 
 
 class HeadlessRenderer:
@@ -169,6 +171,8 @@ class HeadlessRenderer:
         self.metadata = model.metadata
         self.pipeline = ScenePipeline(model.metadata, onnx_infer(model, settings.chunk),
                                       settings.samples, settings.block_samples)
+        self.pipeline.infer = scene_infer(model, settings.chunk, self.pipeline.depths,
+                                          settings.early_stop)
         self._own_ctx = ctx is None
         self.ctx = create_context(require=430) if ctx is None else ctx
         self.gpu = GpuStage(self.ctx)

@@ -106,6 +106,21 @@ def onnx_infer(model, chunk: int = DEFAULT_CHUNK) -> Infer:
     return infer
 
 
+def scene_infer(model, chunk: int = DEFAULT_CHUNK, depths=None,
+                early_stop: float | None = None) -> Infer:
+    """The `infer` for a scene model: `onnx_infer`, wrapped by empty-space skipping when the
+    model carries an occupancy grid and by early ray termination when `early_stop` is set
+    (viewer/skipping.py). depths: [N] the pipeline's sample depths (needed by the wrapper)."""
+    from export.runtime import OccupancyGrid
+    from viewer.skipping import SkippingInfer
+
+    base = onnx_infer(model, chunk)
+    occupancy = OccupancyGrid.from_metadata(model.metadata, str(getattr(model, "path", "model")))
+    if occupancy is None and not early_stop:
+        return base
+    return SkippingInfer(base, depths, occupancy, early_stop or None)
+
+
 def view_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
     """K [3, 3] of the training camera (image size from_hw = (H, W)) for a render of size to_hw.
 

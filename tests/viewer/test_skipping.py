@@ -1,0 +1,110 @@
+"""Empty-space skipping and early termination in the viewer, against the torch fast field."""
+
+import numpy as np
+import pytest
+import torch
+
+from export.onnx_export import export_model
+from export.runtime import OccupancyGrid, open_model
+from train.data import load_scene
+from train.fast import FastConfig, FastField, carve_occupancy
+from train.fit_scene import render_config_for, render_view
+from train.presets import get_preset
+from viewer.headless import HeadlessRenderer, RenderSettings
+from viewer.pipeline import onnx_infer
+from viewer.skipping import SkippingInfer
+
+SIZE = 24
+
+
+@pytest.fixture(scope="module")
+def fast_model(tmp_path_factory):
+    """A small fast field with non-trivial density and the procedural scene's visual hull."""
+    scene = load_scene("procedural", size=SIZE)
+    center, radius = scene.scene_bounds()
+    torch.manual_seed(0)
+    field = FastField(FastConfig(center=tuple(center), radius=radius, resolutions=(8, 16),
+                                 occupancy_resolution=32))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.normal_(0.0, 1.0)
+        field.density_net[-1].bias[0] = 6.0  # dense enough that rays saturate
+    carve_occupancy(field, scene.images, scene.poses, scene.intrinsics)
+    field.eval()
+    preset = get_preset("fast").replace(n_samples=48)
+    render_config = render_config_for(scene, preset, np.arange(3, scene.n_views), np.arange(3))
+    path = tmp_path_factory.mktemp("fast") / "fast.onnx"
+    export_model(field, "fast", render_config, {"test_psnr": None}, path)
+    return field, scene, render_config, path
+
+
+def test_occupancy_metadata_round_trips(fast_model):
+    field, _, _, path = fast_model
+    grid = OccupancyGrid.from_metadata(open_model(path).metadata)
+    assert np.array_equal(grid.grid, field.occupancy.numpy())
+    assert 0.02 < grid.fraction < 0.6
+    points = (np.random.default_rng(0).uniform(-1, 1, (5000, 3)) * 0.8).astype(np.float32)
+    assert np.array_equal(grid.occupied(points), field.occupied(torch.as_tensor(points)).numpy())
+
+
+def test_fast_model_onnx_matches_torch_per_sample(fast_model):
+    field, _, _, path = fast_model
+    model = open_model(path)
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-0.8, 0.8, (3000, 3)).astype(np.float32)
+    dirs = rng.normal(size=(3000, 3)).astype(np.float32)
+    rgb, sigma = model.run(points, dirs, chunk=1000)
+    with torch.no_grad():
+        rgb_t, sigma_t = field.forward_raw(torch.as_tensor(points), torch.as_tensor(dirs))
+    np.testing.assert_allclose(rgb, rgb_t.numpy(), atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(sigma, sigma_t.numpy(), atol=1e-5, rtol=1e-5)
+
+
+def test_skipping_render_matches_torch_reference(fast_model, gl_ctx):
+    field, scene, rc, path = fast_model
+    model = open_model(path)
+    with HeadlessRenderer(model, RenderSettings(), ctx=gl_ctx) as renderer:
+        assert isinstance(renderer.pipeline.infer, SkippingInfer)
+        frame = renderer.render(scene.poses[0], SIZE, SIZE, scene.intrinsics)
+        evaluated = renderer.pipeline.infer.evaluated
+    reference = render_view(field, scene.poses[0], scene.intrinsics, SIZE, SIZE, rc["near"],
+                            rc["far"], rc["n_samples"])
+    assert 0.1 < reference.opacity.mean() < 0.99
+    np.testing.assert_allclose(frame.rgb, reference.rgb.numpy(), atol=1e-4, rtol=0)
+    np.testing.assert_allclose(frame.opacity, reference.opacity.numpy(), atol=1e-4, rtol=0)
+    np.testing.assert_allclose(frame.depth, reference.depth.numpy(), atol=1e-4, rtol=0)
+    assert evaluated < 0.6 * SIZE * SIZE * rc["n_samples"]  # it really skipped
+
+
+@pytest.mark.parametrize("threshold", [1e-2, 1e-3])
+def test_early_termination_changes_colour_by_less_than_threshold(fast_model, threshold):
+    _, scene, rc, path = fast_model
+    model = open_model(path)
+    depths = np.float32(rc["near"]) + np.arange(48, dtype=np.float32) * np.float32(
+        (rc["far"] - rc["near"]) / 48)
+    from viewer.rays import get_rays, sample_points
+
+    origins, directions = get_rays(SIZE, SIZE, np.asarray(scene.intrinsics, np.float64),
+                                   scene.poses[0])
+    points = sample_points(origins.reshape(-1, 3), directions.reshape(-1, 3), depths)
+    dirs = np.broadcast_to(directions.reshape(-1, 1, 3), points.shape).reshape(-1, 3)
+    grid = OccupancyGrid.from_metadata(model.metadata)
+    exact = SkippingInfer(onnx_infer(model), depths, grid)
+    early = SkippingInfer(onnx_infer(model), depths, grid, early_stop=threshold, slab=8)
+    outputs = {}
+    for name, infer in (("exact", exact), ("early", early)):
+        rgb, sigma = infer(points.reshape(-1, 3), dirs)
+        r = torch_composite(rgb.reshape(-1, 48, 3), sigma.reshape(-1, 48), depths)
+        outputs[name] = r
+    assert early.evaluated < exact.evaluated
+    diff = np.abs(outputs["early"][0] - outputs["exact"][0]).max()
+    assert diff < threshold, diff
+    assert np.abs(outputs["early"][1] - outputs["exact"][1]).max() < threshold
+
+
+def torch_composite(rgb, sigma, depths):
+    from train.rendering import volumetric_rendering
+
+    r = volumetric_rendering(torch.as_tensor(rgb), torch.as_tensor(sigma),
+                             torch.as_tensor(depths).expand(sigma.shape[0], -1))
+    return r.rgb.numpy(), r.opacity.numpy()

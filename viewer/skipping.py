@@ -1,0 +1,78 @@
+"""Empty-space skipping and early ray termination for the viewer's inference stage.
+
+Both live in `infer` (see viewer/pipeline.py): the compositor still receives dense
+[n_rays, n_samples] rgb and σ, with zeros where a sample was skipped, so the shader and its
+parity with the torch reference are untouched.
+
+- Occupancy skipping evaluates only the samples in occupied cells of the model's occupancy
+  grid (its metadata). The fast field's density is zero elsewhere by construction of the
+  grid, so the frame is the exact render (`train.fast.render_rays`).
+- Early termination walks the samples front to back in slabs and stops evaluating a ray once
+  its transmittance T falls below `early_stop`: what it could still add is at most T, so the
+  colour (and opacity) change by less than `early_stop`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from export.runtime import OccupancyGrid
+
+LAST_DELTA = 1e9
+
+
+class SkippingInfer:
+    """infer(points [n_rays·N, 3], directions [n_rays·N, 3]) -> (rgb, sigma), skipping samples.
+
+    base_infer: the plain per-sample network call (e.g. `onnx_infer(model, chunk)`).
+    depths: [N] the pipeline's sample depths (shared by every ray).
+    """
+
+    def __init__(self, base_infer, depths, occupancy: OccupancyGrid | None = None,
+                 early_stop: float | None = None, slab: int = 16):
+        self.base_infer = base_infer
+        self.depths = np.asarray(depths, dtype=np.float32)
+        self.occupancy = occupancy
+        self.early_stop = early_stop
+        self.slab = int(slab)
+        n = self.depths.shape[0]
+        self.deltas = np.append(np.diff(self.depths), np.float32(LAST_DELTA)).astype(np.float32)
+        self.evaluated = 0  # samples sent to the network by the last call
+        self.n_samples = n
+
+    def __call__(self, points: np.ndarray, directions: np.ndarray):
+        N = self.n_samples
+        points = points.reshape(-1, N, 3)
+        directions = directions.reshape(-1, N, 3)
+        n_rays = points.shape[0]
+        rgb = np.zeros((n_rays, N, 3), np.float32)
+        sigma = np.zeros((n_rays, N), np.float32)
+        mask = (self.occupancy.occupied(points) if self.occupancy is not None
+                else np.ones((n_rays, N), dtype=bool))
+        self.evaluated = 0
+        if self.early_stop is None:
+            self._evaluate(points, directions, mask, rgb, sigma)
+            return rgb.reshape(-1, 3), sigma.reshape(-1)
+
+        alive = np.ones(n_rays, dtype=bool)
+        optical = np.zeros(n_rays, np.float64)
+        for start in range(0, N, self.slab):
+            stop = min(start + self.slab, N)
+            part = mask[:, start:stop] & alive[:, None]
+            self._evaluate(points[:, start:stop], directions[:, start:stop], part,
+                           rgb[:, start:stop], sigma[:, start:stop])
+            optical += (np.maximum(sigma[:, start:stop], 0) * self.deltas[start:stop]).sum(-1)
+            alive &= np.exp(-optical) >= self.early_stop
+            if not alive.any():
+                break
+        return rgb.reshape(-1, 3), sigma.reshape(-1)
+
+    def _evaluate(self, points, directions, mask, rgb_out, sigma_out) -> None:
+        count = int(mask.sum())
+        if count == 0:
+            return
+        rgb, sigma = self.base_infer(np.ascontiguousarray(points[mask]),
+                                     np.ascontiguousarray(directions[mask]))
+        rgb_out[mask] = rgb
+        sigma_out[mask] = np.asarray(sigma).reshape(-1)
+        self.evaluated += count
