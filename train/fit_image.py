@@ -13,6 +13,7 @@ from tqdm.auto import tqdm
 from train.encoding import positional_encoding
 from train.metrics import psnr
 from train.models import ImageMLP, ImageMLPConfig
+from train.perf import tune_allocator
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -31,7 +32,7 @@ class ImageFitConfig:
     device: str = "cpu"
     precision: str = "bf16"
     """Matmul precision while training: bf16 autocast uses AMX on this CPU (weights, Adam and
-    the reported PSNR stay fp32). `fp32` is the handout's plain loop."""
+    the reported PSNR stay fp32; only the wide middle layer runs in bf16, see _forward). `fp32` is the handout's plain loop."""
     log_every: int = 25
     """Record the PSNR curve every this many iterations."""
 
@@ -75,12 +76,25 @@ def _autocast(precision: str, device: str):
     return contextlib.nullcontext()
 
 
+def _forward(model: ImageMLP, encoded: torch.Tensor, precision: str, device: str):
+    """The MLP with only the wide middle layer in bf16. bf16 keeps 8 mantissa bits: in the first
+    layer it would quantise the high-frequency encoding before it is used, in the last the
+    colours themselves; both layers are thin, so fp32 there costs little."""
+    if precision == "fp32":
+        return model(encoded)
+    hidden = model.layers[:2](encoded)
+    with _autocast(precision, device):
+        hidden = model.layers[2:4](hidden)
+    return model.layers[4:](hidden.float())
+
+
 def fit_image(
     target: np.ndarray, config: ImageFitConfig = ImageFitConfig(), progress: bool = True,
     desc: str | None = None,
 ) -> ImageFitResult:
     """Fit an ImageMLP to `target` [H, W, 3] float in [0, 1] with Adam + full-image MSE."""
     config.validate()
+    tune_allocator()
     torch.manual_seed(config.seed)
     device = torch.device(config.device)
     H, W = target.shape[:2]
@@ -98,8 +112,7 @@ def fit_image(
     )
     start = time.perf_counter()
     for iteration in bar:
-        with _autocast(config.precision, config.device):
-            prediction = model(encoded)
+        prediction = _forward(model, encoded, config.precision, config.device)
         loss = torch.nn.functional.mse_loss(prediction.float(), target_flat)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

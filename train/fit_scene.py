@@ -19,6 +19,7 @@ from train.encoding import positional_encoding
 from train.metrics import psnr
 from train.fast import FastConfig, FastField, carve_occupancy, foreground_mask, render_rays
 from train.models import NerfMLP
+from train.perf import tune_allocator
 from train.presets import ScenePreset
 from train.rays import get_rays
 from train.rendering import RenderResult, one_forward_pass, volumetric_rendering
@@ -138,6 +139,7 @@ def train_scene(
     evaluate once more. resume: a checkpoint.pt of an earlier run to continue from.
     """
     preset.validate()
+    tune_allocator()
     device = torch.device(device)
     torch.manual_seed(preset.seed)
     generator = torch.Generator().manual_seed(preset.seed)
