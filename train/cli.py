@@ -3,37 +3,33 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
 from export.files import OneLineArgumentParser, UserError, cli_entry, ensure_dir
 
 
-def _positive_int(name: str):
+def _int_at_least(minimum: int):
+    """argparse type: an integer >= minimum (argparse prefixes the option's name)."""
+
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-        if value < 1:
-            raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
         return value
 
     return parse
+
+
+def _positive_int(name: str):
+    return _int_at_least(1)
 
 
 def _non_negative_int(name: str):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-        if value < 0:
-            raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-        return value
-
-    return parse
+    return _int_at_least(0)
 
 
 def _int_list(name: str):

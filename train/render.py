@@ -2,51 +2,19 @@
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from export.files import UserError, atomic_path
+from export.posefile import read_poses_file
 from train.checkpoint import build_model, load_checkpoint
 from train.fit_scene import render_view
 from train.metrics import psnr
 
 
-def load_poses_file(path: str | Path) -> dict:
-    """Read a course-format .npz for rendering: `poses` [N, 4, 4] required; `images`
-    [N, H, W, 3] and `intrinsics` [3, 3] optional. UserError naming the file otherwise."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: no such poses file")
-    try:
-        with np.load(path) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
-        raise UserError(f"{path}: not a readable .npz ({error})") from None
-    poses = arrays.get("poses")
-    if poses is None:
-        raise UserError(f"{path}: no 'poses' array (keys: {sorted(arrays)})")
-    if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)) or len(poses) == 0:
-        raise UserError(f"{path}: 'poses' must be [N, 4, 4], got {list(poses.shape)}")
-    if not np.isfinite(poses).all():
-        raise UserError(f"{path}: 'poses' contains NaN or infinity")
-    out = {"poses": poses.astype(np.float32)}
-    images = arrays.get("images")
-    if images is not None:
-        if images.ndim != 4 or images.shape[0] != len(poses) or images.shape[-1] not in (3, 4):
-            raise UserError(f"{path}: 'images' must be [N, H, W, 3] matching poses, "
-                            f"got {list(images.shape)}")
-        images = images.astype(np.float32) / (255.0 if images.dtype == np.uint8 else 1.0)
-        out["images"] = images[..., :3]
-    if "intrinsics" in arrays:
-        K = arrays["intrinsics"].astype(np.float32)
-        if K.shape != (3, 3) or not np.isfinite(K).all():
-            raise UserError(f"{path}: 'intrinsics' must be a finite [3, 3] matrix")
-        out["intrinsics"] = K
-    return out
+load_poses_file = read_poses_file  # the one reader, shared with the viewer
 
 
 def render_poses_file(checkpoint, poses_path, out_path, chunk=2**15, device="cpu",

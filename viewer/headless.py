@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from export.files import UserError, atomic_path, ensure_dir
+from export.posefile import read_poses_file  # noqa: F401  (part of this module's API)
 from viewer.pipeline import (DEFAULT_BLOCK_SAMPLES, DEFAULT_CHUNK, Frame, GpuStage,
                              ScenePipeline, depth_image, onnx_infer, orbit_camera, render_frame, scene_infer,
                              to_uint8, view_intrinsics)
@@ -27,51 +27,6 @@ VIDEO_SUFFIXES = (".gif", ".mp4")
 
 
 # --- inputs ----------------------------------------------------------------------------------
-
-def read_poses_file(path: str | Path) -> dict:
-    """A course-format .npz to render: `poses` [N, 4, 4] (or [N, 3, 4]) required, `images`
-    [N, H, W, 3|4] (uint8 or float) and `intrinsics` [3, 3] optional. Returns float32 arrays
-    poses, and images [N, H, W, 3] / intrinsics when present. UserError naming the file otherwise.
-
-    The torch-free twin of train.render.load_poses_file (which imports torch with its module);
-    tests/viewer/test_headless.py checks that the two agree.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: no such poses file")
-    if not zipfile.is_zipfile(path):
-        raise UserError(f"{path}: not a readable .npz (not a zip archive)")
-    try:
-        with np.load(path) as data:
-            arrays = {key: data[key] for key in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
-        reason = " ".join(str(error).split())[:120] or type(error).__name__
-        raise UserError(f"{path}: not a readable .npz ({reason})") from None
-    poses = arrays.get("poses")
-    if poses is None:
-        raise UserError(f"{path}: no 'poses' array (keys: {sorted(arrays)})")
-    if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)) or len(poses) == 0:
-        raise UserError(f"{path}: 'poses' must be [N, 4, 4], got {list(poses.shape)}")
-    if not np.isfinite(poses).all():
-        raise UserError(f"{path}: 'poses' contains NaN or infinity")
-    if poses.shape[1] == 3:
-        bottom = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (len(poses), 1, 4))
-        poses = np.concatenate((poses, bottom), axis=1)
-    out = {"poses": poses.astype(np.float32)}
-    images = arrays.get("images")
-    if images is not None:
-        if images.ndim != 4 or images.shape[0] != len(poses) or images.shape[-1] not in (3, 4):
-            raise UserError(f"{path}: 'images' must be [N, H, W, 3] matching poses, "
-                            f"got {list(images.shape)}")
-        scale = 255.0 if images.dtype == np.uint8 else 1.0
-        out["images"] = (images.astype(np.float32) / scale)[..., :3]
-    if "intrinsics" in arrays:
-        K = arrays["intrinsics"].astype(np.float32)
-        if K.shape != (3, 3) or not np.isfinite(K).all():
-            raise UserError(f"{path}: 'intrinsics' must be a finite [3, 3] matrix")
-        out["intrinsics"] = K
-    return out
-
 
 def camera_pose(metadata: dict, azimuth: float | None = None, elevation: float | None = None,
                 radius: float | None = None) -> np.ndarray:

@@ -26,9 +26,7 @@ from train.fit_scene import render_view
 from train.models import ImageMLP, ImageMLPConfig, NerfConfig, NerfMLP
 from train.procedural import (FAR, NEAR, make_procedural_scene, procedural_intrinsics,
                               procedural_poses)
-from train.render import load_poses_file
 from viewer import cli
-from viewer.headless import read_poses_file
 from viewer.image_view import grid_coords, render_image
 from viewer.pipeline import to_uint8
 
@@ -160,13 +158,6 @@ def test_grid_coords_are_the_fit_grid():
     np.testing.assert_allclose(grid_coords(17, 10), pixel_coordinates(10, 17).numpy(),
                                atol=6e-8, rtol=0)
     assert grid_coords(17, 10)[0].tolist() == [0, 0] and grid_coords(17, 10)[-1].tolist() == [1, 1]
-
-
-def test_read_poses_file_agrees_with_train(models):
-    ours, theirs = read_poses_file(models["poses"]), load_poses_file(models["poses"])
-    assert set(ours) == set(theirs)
-    for key in ours:
-        np.testing.assert_array_equal(ours[key], theirs[key])
 
 
 # --- errors ------------------------------------------------------------------------------------
