@@ -1,0 +1,100 @@
+import numpy as np
+import torch
+
+from train.data import load_scene
+from train.fast import FastConfig, FastField, carve_occupancy, foreground_mask, render_rays
+from train.fit_scene import train_scene
+from train.presets import get_preset
+from train.rendering import volumetric_rendering
+from train.sampling import stratified_sampling
+
+
+class SphereField(FastField):
+    """Known geometry: σ = 40 inside a ball of radius 0.3 around (0.1, 0, 0), exactly 0 outside;
+    colour varies with position and direction."""
+
+    def density(self, points):
+        return 40.0 * ((points - torch.tensor([0.1, 0.0, 0.0])).norm(dim=-1) < 0.3).float()
+
+    def forward_raw(self, points, directions):
+        unit = directions / directions.norm(dim=-1, keepdim=True)
+        rgb = torch.sigmoid(torch.cat((points[:, :2] * 3, unit[:, :1]), dim=-1))
+        return rgb, self.density(points)
+
+
+def rays(n=300, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    origins = torch.tensor([0.0, 0.0, -1.3]).expand(n, 3)
+    directions = torch.cat((torch.rand(n, 2, generator=g) - 0.5, torch.ones(n, 1)), dim=-1)
+    return origins, directions
+
+
+def test_packed_compositing_matches_the_reference():
+    field = FastField(FastConfig(radius=0.7, resolutions=(8, 16), occupancy_resolution=16))
+    with torch.no_grad():
+        for g in field.grids:
+            g.normal_(0, 1.5)
+    o, d = rays()
+    packed = render_rays(field, o, d, 0.667, 2.0, 64, use_occupancy=False)
+    points, depths = stratified_sampling(o, d, 0.667, 2.0, 64)
+    rgb, sigma = field.forward_raw(points.reshape(-1, 3),
+                                   d[:, None].expand_as(points).reshape(-1, 3))
+    reference = volumetric_rendering(rgb.reshape(300, 64, 3), sigma.reshape(300, 64), depths)
+    assert 0.05 < reference.opacity.mean() < 0.95  # a non-trivial case
+    for name in ("rgb", "depth", "opacity", "weights", "transmittance", "alpha"):
+        torch.testing.assert_close(getattr(packed, name), getattr(reference, name),
+                                   atol=1e-5, rtol=0, msg=name)
+
+
+def test_occupancy_skipping_leaves_the_image_unchanged():
+    field = SphereField(FastConfig(radius=0.7, resolutions=(4,), occupancy_resolution=32))
+    occupied = field.update_occupancy(threshold=0.01 / (1.333 / 128))
+    assert 0.0 < occupied < 0.25  # the grid found the ball and most space is empty
+    o, d = rays(500)
+    full = render_rays(field, o, d, 0.667, 2.0, 128, use_occupancy=False)
+    skipped = render_rays(field, o, d, 0.667, 2.0, 128, use_occupancy=True)
+    assert full.opacity.max() > 0.99 and full.opacity.min() < 0.01
+    for name in ("rgb", "depth", "opacity"):
+        torch.testing.assert_close(getattr(skipped, name), getattr(full, name), atol=1e-4,
+                                   rtol=0)
+    # and it really skips: far fewer samples are occupied than evaluated without the grid
+    points, _ = stratified_sampling(o, d, 0.667, 2.0, 128)
+    assert field.occupied(points).float().mean() < 0.2
+
+
+def test_visual_hull_keeps_the_object_and_carves_the_rest():
+    scene = load_scene("procedural", size=32, )
+    field = FastField(FastConfig(center=tuple(scene.scene_bounds()[0]),
+                                 radius=scene.scene_bounds()[1], occupancy_resolution=32))
+    fraction = carve_occupancy(field, scene.images, scene.poses, scene.intrinsics)
+    assert fraction is not None and 0.02 < fraction < 0.5
+    from train.procedural import procedural_occupancy
+
+    # every solid point of the procedural scene stays in an occupied cell
+    g = torch.Generator().manual_seed(0)
+    candidates = (torch.rand(200_000, 3, generator=g) * 2 - 1) * 0.6
+    solid = torch.as_tensor(procedural_occupancy(candidates.numpy()))
+    assert solid.sum() > 1000
+    assert field.occupied(candidates[solid]).all()
+
+
+def test_foreground_mask_needs_a_uniform_background():
+    images = np.random.default_rng(0).uniform(0.2, 1, (2, 8, 8, 3)).astype(np.float32)
+    assert foreground_mask(images) is None
+    images[:, :4] = 0.0
+    mask = foreground_mask(images, dilate_pixels=1)
+    assert mask[:, 6:].all() and not mask[:, :2].any() and mask[:, 3].all()  # dilated by 1
+
+
+def test_fast_preset_trains_end_to_end_at_32px(tmp_path):
+    scene = load_scene("procedural", size=32)
+    preset = get_preset("fast").replace(iterations=80, eval_every=40, rays_per_batch=1024,
+                                        occupancy_warmup=48, occupancy_every=8)
+    result = train_scene(scene, preset, out_dir=tmp_path, progress=False)
+    assert result.curve[-1][1] > result.curve[0][1] + 3.0, result.curve
+    from train.checkpoint import build_model, load_checkpoint
+
+    model = build_model(load_checkpoint(tmp_path / "checkpoint.pt"))
+    assert isinstance(model, FastField)
+    assert torch.equal(model.occupancy, result.model.occupancy)
+    assert 0 < model.occupancy.float().mean() < 0.5
