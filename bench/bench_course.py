@@ -60,23 +60,28 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--run", type=int, default=0, help="also train this many course iterations")
     p.add_argument("--precision", default="bf16", help="precision of the --run")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --run")
+    p.add_argument("--skip-timing", action="store_true", help="only the --run")
     p.add_argument("--out", type=Path, default=Path("bench/out/course"))
     args = p.parse_args()
     scene = load_scene(args.data)
     print(f"# {args.data.name}: {scene.n_views} views at {scene.W}×{scene.H}\n# {machine()}")
     rows = []
     base = None
-    for precision in ("fp32", "bf16"):
+    for precision in () if args.skip_timing else ("fp32", "bf16"):
         s = seconds_per_iteration(scene, precision, args.repeats)
         base = base or s
         rows.append([precision, s, f"{s * 3000 / 3600:.1f} h", f"{base / s:.2f}×"])
-    print(table(["precision", "s / iteration", "3000 iterations", "speed-up"], rows))
+    if rows:
+        print(table(["precision", "s / iteration", "3000 iterations", "speed-up"], rows))
     if args.run:
         args.out.mkdir(parents=True, exist_ok=True)
-        preset = get_preset("course").replace(iterations=args.run, precision=args.precision)
+        preset = get_preset("course").replace(iterations=args.run, precision=args.precision,
+                                              seed=args.seed)
         result = train_scene(scene, preset, out_dir=args.out)
         write_scene_outputs(result, scene, None, args.out)
-        print(f"\ncourse run, {args.run} iterations ({args.precision}): held-out PSNR "
+        print(f"\ncourse run, {args.run} iterations ({args.precision}, seed {args.seed}): "
+              f"held-out PSNR "
               f"{result.test_psnr:.2f} dB in {result.seconds / 60:.1f} min; curve "
               f"{[(i, round(v, 2)) for i, v in result.curve]}\nfigures: {args.out}")
     return 0
