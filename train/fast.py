@@ -80,10 +80,18 @@ class FastField(nn.Module):
         return (points - self.center) / self.config.radius
 
     def _features(self, x: torch.Tensor) -> torch.Tensor:
-        grid = x.reshape(1, -1, 1, 1, 3)  # grid_sample wants [1, D, H, W, 3] sample positions
-        feats = [F.grid_sample(g, grid, mode="bilinear", padding_mode="border",
-                               align_corners=True).reshape(g.shape[1], -1) for g in self.grids]
-        return torch.cat(feats, dim=0).transpose(0, 1)  # [n, features · levels]
+        n = x.shape[0]
+        # torch's CPU 3D grid_sample parallelises over the batch only: split the points into
+        # one batch entry per thread (the grid is expanded, not copied). Export keeps batch 1.
+        parts = 1 if torch.compiler.is_exporting() else \
+            max(1, min(torch.get_num_threads(), n // 8192))
+        if parts > 1 and n % parts:
+            x = F.pad(x, (0, 0, 0, parts - n % parts))
+        grid = x.reshape(parts, -1, 1, 1, 3)  # grid_sample wants [N, D, H, W, 3] positions
+        feats = [F.grid_sample(g.expand(parts, -1, -1, -1, -1), grid, mode="bilinear",
+                               padding_mode="border", align_corners=True)
+                 .transpose(0, 1).reshape(g.shape[1], -1) for g in self.grids]
+        return torch.cat(feats, dim=0)[:, :n].transpose(0, 1)  # [n, features · levels]
 
     def _density(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.density_net(self._features(x))

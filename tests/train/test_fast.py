@@ -98,3 +98,30 @@ def test_fast_preset_trains_end_to_end_at_32px(tmp_path):
     assert isinstance(model, FastField)
     assert torch.equal(model.occupancy, result.model.occupancy)
     assert 0 < model.occupancy.float().mean() < 0.5
+
+
+def test_lookup_split_across_threads_equals_the_exported_single_batch():
+    """_features splits large inputs into one grid_sample batch entry per thread (torch's
+    3D grid_sample parallelises over the batch only); values and gradients must equal the
+    single-batch lookup the ONNX graph uses, including an odd count that needs padding."""
+    torch.manual_seed(0)
+    field = FastField(FastConfig(resolutions=(8, 16, 32)))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.uniform_(-1.0, 1.0)
+    x = (torch.rand(20_001, 3) * 2 - 1).requires_grad_(True)
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n_threads in (2, 1):  # 2: split into 2 batch entries; 1: one entry, as exported
+            torch.set_num_threads(n_threads)
+            features = field._features(x)
+            grads = torch.autograd.grad((features ** 2).sum(), [x, *field.grids])
+            results.append((features.detach(), grads))
+    finally:
+        torch.set_num_threads(threads)
+    (split, split_grads), (single, single_grads) = results
+    assert split.shape == (20_001, 2 * 3)
+    torch.testing.assert_close(split, single, atol=1e-6, rtol=1e-6)
+    for a, b in zip(split_grads, single_grads):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-5)
