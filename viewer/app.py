@@ -379,6 +379,7 @@ class AppOptions:
     samples: int | None = None
     block_samples: int = DEFAULT_BLOCK_SAMPLES
     early_stop: float | None = 1e-3
+    bake: bool = True
     screenshot_dir: Path = Path(".")
     max_frames: int | None = None
     azimuth: float | None = None
@@ -508,7 +509,8 @@ class App:
             self.pipeline = ScenePipeline(self.metadata, onnx_infer(self.model, self.options.chunk),
                                           self.options.samples, self.options.block_samples)
             self.pipeline.infer = scene_infer(self.model, self.options.chunk,
-                                              self.pipeline.depths, self.options.early_stop)
+                                              self.pipeline.depths, self.options.early_stop,
+                                              self.options.bake)
             self.gpu = GpuStage(self.ctx)
             camera = orbit_camera(self.metadata)  # R returns to the first training pose
             if self.options.radius is not None:

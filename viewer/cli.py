@@ -90,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--early-stop", type=float, default=None, metavar="T",
                    help="stop a ray once its transmittance < T (colour error < T); "
                         "default: off headless (exact), 1e-3 in the window; 0 = off")
+    p.add_argument("--bake", action=argparse.BooleanOptionalAction, default=None,
+                   help="models without an occupancy grid (course NeRF): bake one once, cache "
+                        "it next to the model and skip empty space; default: on in the window, "
+                        "off headless (exact)")
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime provider: cpu (default), cuda, ...")
     p.add_argument("--threads", type=_positive(int, "--threads"),
@@ -140,7 +144,8 @@ def _headless(args, model, poses: dict | None) -> None:
         return
     if args.early_stop is not None and not 0 <= args.early_stop < 1:
         raise UserError(f"--early-stop must be in [0, 1), got {args.early_stop}")
-    settings = RenderSettings(args.chunk, args.samples, args.block, args.early_stop or None)
+    settings = RenderSettings(args.chunk, args.samples, args.block, args.early_stop or None,
+                              bool(args.bake))
     if args.poses:
         headless.render_poses(model, poses, args.out, args.width, args.height, settings,
                               progress=not args.quiet)
@@ -198,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
                          samples=args.samples, block_samples=args.block,
                          screenshot_dir=args.screenshot_dir, max_frames=args.max_frames,
                          azimuth=args.azimuth, elevation=args.elevation, radius=args.radius,
-                         early_stop=1e-3 if args.early_stop is None else (args.early_stop or None))
+                         early_stop=1e-3 if args.early_stop is None else (args.early_stop or None),
+                         bake=True if args.bake is None else args.bake)
     stats = run_app(model, options, script)
     print(f"nerf-view: {stats.frames} frames rendered; last title: {stats.title}")
     if stats.errors:  # they were shown in the title; repeat them where a log can see them

@@ -110,6 +110,9 @@ class RenderSettings:
     block_samples: int = DEFAULT_BLOCK_SAMPLES
     early_stop: float | None = None
     """Stop evaluating a ray once its transmittance is below this (None: exact render)."""
+    bake: bool = False
+    """Models without an occupancy grid (the course NeRF): bake one and skip empty space
+    (viewer/bake.py; approximate, so off by default here)."""
 
 
 class HeadlessRenderer:
@@ -127,7 +130,7 @@ class HeadlessRenderer:
         self.pipeline = ScenePipeline(model.metadata, onnx_infer(model, settings.chunk),
                                       settings.samples, settings.block_samples)
         self.pipeline.infer = scene_infer(model, settings.chunk, self.pipeline.depths,
-                                          settings.early_stop)
+                                          settings.early_stop, settings.bake)
         self._own_ctx = ctx is None
         self.ctx = create_context(require=430) if ctx is None else ctx
         self.gpu = GpuStage(self.ctx)

@@ -107,15 +107,20 @@ def onnx_infer(model, chunk: int = DEFAULT_CHUNK) -> Infer:
 
 
 def scene_infer(model, chunk: int = DEFAULT_CHUNK, depths=None,
-                early_stop: float | None = None) -> Infer:
+                early_stop: float | None = None, bake: bool = False, log=print) -> Infer:
     """The `infer` for a scene model: `onnx_infer`, wrapped by empty-space skipping when the
-    model carries an occupancy grid and by early ray termination when `early_stop` is set
+    model carries an occupancy grid (or, with `bake`, when one is baked for it: see
+    viewer/bake.py) and by early ray termination when `early_stop` is set
     (viewer/skipping.py). depths: [N] the pipeline's sample depths (needed by the wrapper)."""
     from export.runtime import OccupancyGrid
     from viewer.skipping import SkippingInfer
 
     base = onnx_infer(model, chunk)
     occupancy = OccupancyGrid.from_metadata(model.metadata, str(getattr(model, "path", "model")))
+    if occupancy is None and bake:
+        from viewer.bake import cached_occupancy
+
+        occupancy = cached_occupancy(model, base, log=log)
     if occupancy is None and not early_stop:
         return base
     return SkippingInfer(base, depths, occupancy, early_stop or None)

@@ -1,0 +1,91 @@
+"""Baked occupancy grids for models without one (viewer/bake.py): what they keep, the cache."""
+
+import numpy as np
+import pytest
+
+from viewer.bake import bake_occupancy, cache_path, cached_occupancy
+from viewer.skipping import SkippingInfer
+
+CENTER = np.array([0.1, -0.2, 0.05], np.float32)
+BALL = 0.3  # density lives in this ball around CENTER only
+METADATA = {"scene_center": CENTER.tolist(), "scene_radius": 0.6, "near": 0.5, "far": 2.5,
+            "n_samples": 64}
+
+
+class Ball:
+    """infer(points, directions) -> (rgb, sigma) of an analytic ball; counts its calls."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, points, directions):
+        self.calls += 1
+        points = np.asarray(points, np.float32)
+        inside = np.linalg.norm(points - CENTER, axis=-1) < BALL
+        rgb = np.full(points.shape, 0.5, np.float32)
+        return rgb, np.where(inside, 20.0, 0.0).astype(np.float32)
+
+
+def test_baked_grid_covers_the_ball_and_little_else():
+    grid = bake_occupancy(Ball(), METADATA, resolution=24, probes=4)
+    G = 24
+    idx = np.stack(np.meshgrid(*[np.arange(G)] * 3, indexing="ij"), -1)
+    centres = ((idx + 0.5) / G * 2 - 1) * 0.6 + CENTER
+    distance = np.linalg.norm(centres - CENTER, axis=-1)
+    cell = 1.2 / G
+    assert grid.grid[distance < BALL].all()
+    assert not grid.grid[distance > BALL + 2.5 * cell * np.sqrt(3)].any()
+    assert 0.05 < grid.fraction < 0.35
+
+
+def test_skipping_with_a_baked_grid_drops_no_sample_with_density():
+    ball = Ball()
+    grid = bake_occupancy(ball, METADATA, resolution=24, probes=4)
+    rng = np.random.default_rng(0)
+    depths = np.linspace(METADATA["near"], METADATA["far"], 64, dtype=np.float32)
+    origins = rng.normal(size=(300, 3)).astype(np.float32)
+    origins *= 1.6 / np.linalg.norm(origins, axis=-1, keepdims=True)
+    targets = CENTER + rng.uniform(-0.35, 0.35, (300, 3)).astype(np.float32)
+    directions = (targets - origins) / np.linalg.norm(targets - origins, axis=-1, keepdims=True)
+    points = (origins[:, None] + depths[None, :, None] * directions[:, None]).reshape(-1, 3)
+    dirs = np.repeat(directions, 64, axis=0)
+    skipping = SkippingInfer(ball, depths, grid)
+    rgb, sigma = skipping(points, dirs)
+    _, exact = ball(points, dirs)
+    assert (exact > 0).sum() > 1000  # the rays do cross the ball
+    np.testing.assert_array_equal(sigma, exact)  # every sample with density was evaluated
+    assert skipping.evaluated < 0.5 * points.shape[0]  # and most empty ones were not
+
+
+class StubModel:
+    def __init__(self, path):
+        self.path, self.metadata = path, METADATA
+
+
+def test_grid_is_cached_next_to_the_model_and_rebaked_when_it_changes(tmp_path):
+    model_file = tmp_path / "model.onnx"
+    model_file.write_bytes(b"version 1")
+    ball, messages = Ball(), []
+    first = cached_occupancy(StubModel(model_file), ball, resolution=16, probes=2,
+                             log=messages.append)
+    assert cache_path(model_file).is_file() and ball.calls > 0
+    calls = ball.calls
+    again = cached_occupancy(StubModel(model_file), ball, resolution=16, probes=2,
+                             log=messages.append)
+    assert ball.calls == calls  # read from the cache, nothing probed
+    np.testing.assert_array_equal(again.grid, first.grid)
+    np.testing.assert_allclose(again.center, first.center, atol=0, rtol=0)
+    model_file.write_bytes(b"version 2")  # another model under the same name
+    cached_occupancy(StubModel(model_file), ball, resolution=16, probes=2, log=messages.append)
+    assert ball.calls > calls
+    assert sum("baking" in m for m in messages) == 2
+
+
+@pytest.mark.parametrize("garbage", [b"", b"not an npz"])
+def test_a_broken_cache_is_rebaked(tmp_path, garbage):
+    model_file = tmp_path / "model.onnx"
+    model_file.write_bytes(b"model")
+    cache_path(model_file).write_bytes(garbage)
+    ball = Ball()
+    grid = cached_occupancy(StubModel(model_file), ball, resolution=8, probes=1, log=lambda m: None)
+    assert ball.calls > 0 and grid.grid.shape == (8, 8, 8)
