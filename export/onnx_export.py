@@ -276,7 +276,8 @@ def graph_opset(proto) -> int:
 def occupancy_metadata(model: nn.Module) -> dict | None:
     """The model's occupancy bitfield for the viewer (fast field), or None.
 
-    {"resolution": G, "center": [3], "radius": r, "bits": base64 of np.packbits of the
+    {"resolution": G, "center": [3], "radius": [3] half side per axis (older files: one
+    number), "bits": base64 of np.packbits of the
     [G, G, G] bool grid in C order, indexed [x cell, y cell, z cell]} — cell index
     floor((p − center)/radius + 1) · G/2, as `train.fast.FastField.occupied` computes it.
     """
@@ -288,7 +289,7 @@ def occupancy_metadata(model: nn.Module) -> dict | None:
     bits = np.packbits(grid.detach().cpu().numpy().astype(bool).reshape(-1))
     return {"resolution": int(grid.shape[0]),
             "center": [float(c) for c in model.config.center],
-            "radius": float(model.config.radius),
+            "radius": [float(r) for r in model.config.half_extent],
             "bits": base64.b64encode(bits.tobytes()).decode("ascii")}
 
 

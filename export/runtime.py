@@ -282,13 +282,14 @@ def open_model(path: str | os.PathLike, provider: str = "cpu",
 class OccupancyGrid:
     """The occupancy bitfield a fast-field model carries in its metadata (torch-free).
 
-    grid: bool [G, G, G] indexed [x cell, y cell, z cell] over the box center ± radius.
+    grid: bool [G, G, G] indexed [x cell, y cell, z cell] over the box center ± radius
+    (radius: one number or a half side per axis).
     """
 
-    def __init__(self, grid: np.ndarray, center, radius: float):
+    def __init__(self, grid: np.ndarray, center, radius):
         self.grid = np.asarray(grid, dtype=bool)
         self.center = np.asarray(center, dtype=np.float32)
-        self.radius = float(radius)
+        self.radius = np.asarray(radius, dtype=np.float32)  # scalar (a cube) or [3] per axis
 
     @classmethod
     def from_metadata(cls, metadata: dict, source: str = "model") -> "OccupancyGrid | None":
@@ -312,7 +313,7 @@ class OccupancyGrid:
     def occupied(self, points: np.ndarray) -> np.ndarray:
         """bool [...] for points [..., 3]: inside the box and in an occupied cell."""
         G = self.grid.shape[0]
-        x = (np.asarray(points, dtype=np.float32) - self.center) / np.float32(self.radius)
+        x = (np.asarray(points, dtype=np.float32) - self.center) / self.radius
         inside = (np.abs(x) <= 1.0).all(axis=-1)
         cell = np.clip(((x + 1.0) * (0.5 * G)).astype(np.int64), 0, G - 1)
         return inside & self.grid[cell[..., 0], cell[..., 1], cell[..., 2]]

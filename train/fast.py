@@ -26,8 +26,9 @@ from train.encoding import encoded_dim, positional_encoding
 class FastConfig:
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Centre of the axis-aligned box the grids cover (world units)."""
-    radius: float = 0.7
-    """Half the side of that box; points outside it have zero density."""
+    radius: float | tuple[float, float, float] = 0.7
+    """Half the side of that box (one number: a cube; three: per axis x, y, z); points
+    outside it have zero density."""
     resolutions: tuple[int, ...] = (16, 24, 36, 54, 80, 120)
     """Cells per side of each feature grid, coarse to fine."""
     features: int = 2
@@ -44,11 +45,22 @@ class FastConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["center"], d["resolutions"] = list(self.center), list(self.resolutions)
+        if isinstance(self.radius, tuple):
+            d["radius"] = list(self.radius)
         return d
 
     def __post_init__(self):
         self.center = tuple(float(c) for c in self.center)
         self.resolutions = tuple(int(r) for r in self.resolutions)
+        if isinstance(self.radius, (list, tuple)):
+            self.radius = tuple(float(r) for r in self.radius)
+        else:
+            self.radius = float(self.radius)
+
+    @property
+    def half_extent(self) -> tuple[float, float, float]:
+        """The box's half side along x, y, z."""
+        return self.radius if isinstance(self.radius, tuple) else (self.radius,) * 3
 
 
 class FastField(nn.Module):
@@ -69,6 +81,8 @@ class FastField(nn.Module):
             nn.Linear(c.geo_features + encoded_dim(3, c.dir_frequencies), c.hidden), nn.ReLU(),
             nn.Linear(c.hidden, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 3))
         self.register_buffer("center", torch.tensor(c.center, dtype=torch.float32))
+        self.register_buffer("half_extent", torch.tensor(c.half_extent, dtype=torch.float32),
+                             persistent=False)  # derived from the config
         G = c.occupancy_resolution
         # density EMA per occupancy cell (training only) and the bitfield derived from it
         self.register_buffer("occupancy_density", torch.zeros(G, G, G))
@@ -77,7 +91,7 @@ class FastField(nn.Module):
     # -- field ------------------------------------------------------------------------
     def normalise(self, points: torch.Tensor) -> torch.Tensor:
         """World points [n, 3] -> grid coordinates in [-1, 1]³ (inside the box)."""
-        return (points - self.center) / self.config.radius
+        return (points - self.center) / self.half_extent
 
     def _features(self, x: torch.Tensor) -> torch.Tensor:
         n = x.shape[0]
@@ -135,7 +149,7 @@ class FastField(nn.Module):
         idx = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 3)
         jitter = torch.rand(idx.shape, generator=generator)
         x = (idx + jitter) / G * 2.0 - 1.0
-        points = x * self.config.radius + self.center
+        points = x * self.half_extent + self.center
         sigma = torch.cat([self.density(p) for p in points.split(chunk)])
         self.occupancy_density.copy_(torch.maximum(self.occupancy_density * decay,
                                                    sigma.reshape(G, G, G)))
@@ -252,13 +266,16 @@ def foreground_mask(images, background=(0.0, 0.0, 0.0), tolerance: float = 2.0 /
 
 @torch.no_grad()
 def carve_occupancy(field: FastField, images, poses, intrinsics, background=(0.0, 0.0, 0.0),
-                    tolerance: float = 2.0 / 255.0, dilate_pixels: int = 2) -> float | None:
+                    tolerance: float = 2.0 / 255.0, dilate_pixels: int = 2,
+                    min_views: int = 1) -> float | None:
     """Visual-hull initialisation: clear every cell some training view sees as background.
 
     images [N, H, W, 3] (numpy or torch), poses [N, 4, 4] OpenCV c2w, intrinsics [3, 3].
     A pixel is background when all channels are within `tolerance` of `background`; each
     view's foreground mask is dilated by `dilate_pixels` first (a cell covers ~2 pixels at
     100 px), and the carved grid is dilated by one cell, so the hull stays conservative.
+    Cells inside fewer than `min_views` views' frustums are cleared too (with 1: no training
+    ray crosses them).
     Scenes whose views show (almost) no uniform background are left alone (returns None).
     Returns the occupied fraction.
     """
@@ -271,8 +288,9 @@ def carve_occupancy(field: FastField, images, poses, intrinsics, background=(0.0
 
     G = field.config.occupancy_resolution
     idx = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    centres = ((idx + 0.5) / G * 2.0 - 1.0) * field.config.radius + field.center  # [G³, 3]
+    centres = ((idx + 0.5) / G * 2.0 - 1.0) * field.half_extent + field.center  # [G³, 3]
     keep = torch.ones(centres.shape[0], dtype=torch.bool)
+    seen = torch.zeros(centres.shape[0], dtype=torch.int64)
     for view in range(N):
         rotation, t = poses[view, :3, :3], poses[view, :3, 3]
         cam = (centres - t) @ rotation  # world -> camera: Rᵀ (x − t)
@@ -283,8 +301,43 @@ def carve_occupancy(field: FastField, images, poses, intrinsics, background=(0.0
         seen_empty = torch.zeros_like(keep)
         seen_empty[visible] = ~foreground[view, v[visible], u[visible]]
         keep &= ~seen_empty
+        seen += visible
+    # a cell no training camera sees lies on no training ray: nothing could be learnt there
+    keep &= seen >= min_views
     hull = keep.reshape(G, G, G)
     hull = F.max_pool3d(hull[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
     field.occupancy.copy_(hull & field.occupancy)
     field.register_buffer("hull", hull.clone(), persistent=False)
     return float(field.occupancy.float().mean())
+
+
+def fit_box_to_hull(config: FastConfig, images, poses, intrinsics, background=(0.0, 0.0, 0.0),
+                    margin_cells: int = 2) -> FastConfig | None:
+    """`config` with its box (center, radius) shrunk to the box around the visual hull.
+
+    The scene box from the cameras (`Scene.scene_bounds`) is a conservative sphere bound; the
+    object often fills half of it or less per axis, which would leave most of every grid's
+    cells (and the occupancy grid's) on empty space; the fitted box has its own half side per
+    axis (grid_sample normalises each axis on its own, so cells follow the object's shape). The hull is carved on config's box, and the
+    cube around its occupied cells (plus `margin_cells` occupancy cells, inside the old box)
+    becomes the new box. None when the views show no uniform background (no hull).
+    """
+    import dataclasses
+
+    probe = FastField(dataclasses.replace(config, resolutions=(2,)))
+    # the object is in (nearly) every camera's frustum; what only a few cameras see close up
+    # cannot be carved by the others and would stretch the box
+    if carve_occupancy(probe, images, poses, intrinsics, background,
+                       min_views=max(1, len(poses) // 2)) is None:
+        return None
+    cells = torch.nonzero(probe.occupancy)
+    if cells.numel() == 0:
+        return None
+    G = config.occupancy_resolution
+    lo = ((cells.min(0).values - margin_cells).float() / G * 2.0 - 1.0).clamp(-1.0, 1.0)
+    hi = ((cells.max(0).values + 1 + margin_cells).float() / G * 2.0 - 1.0).clamp(-1.0, 1.0)
+    half = torch.tensor(config.half_extent)
+    center = torch.tensor(config.center) + half * (lo + hi) / 2.0
+    radius = half * (hi - lo) / 2.0
+    return dataclasses.replace(config, center=tuple(float(c) for c in center),
+                               radius=tuple(float(r) for r in radius))

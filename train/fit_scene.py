@@ -17,7 +17,8 @@ from train.checkpoint import build_model, load_checkpoint, save_checkpoint
 from train.data import Scene, split_views
 from train.encoding import positional_encoding
 from train.metrics import psnr
-from train.fast import FastConfig, FastField, carve_occupancy, foreground_mask, render_rays
+from train.fast import (FastConfig, FastField, carve_occupancy, fit_box_to_hull,
+                        foreground_mask, render_rays)
 from train.models import NerfMLP
 from train.perf import tune_allocator
 from train.presets import ScenePreset
@@ -150,7 +151,7 @@ def train_scene(
         raise UserError(f"{scene.name}: need 0 <= near < far, got near={near}, far={far}")
     render_config = render_config_for(scene, preset, train_idx, test_idx)
 
-    kind, model = make_model(preset, scene)
+    kind, model = make_model(preset, scene, train_idx)
     if kind == "fast":
         carved = carve_occupancy(model, scene.images[train_idx], scene.poses[train_idx],
                                  scene.intrinsics, scene.background)
@@ -272,12 +273,16 @@ def train_scene(
                           test_renders=[_cpu(r) for r in renders])
 
 
-def make_model(preset: ScenePreset, scene: Scene) -> tuple[str, torch.nn.Module]:
-    """(kind, module) for the preset's model config; the fast field's box fits the scene."""
+def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, torch.nn.Module]:
+    """(kind, module) for the preset's model config. The fast field's box is the scene's
+    bounds, shrunk to the visual hull of the training views (`train_idx`) when there is one."""
     if isinstance(preset.model, FastConfig):
         center, radius = scene.scene_bounds()
         config = dataclasses.replace(preset.model, center=tuple(float(c) for c in center),
                                      radius=float(radius))
+        if train_idx is not None:
+            config = fit_box_to_hull(config, scene.images[train_idx], scene.poses[train_idx],
+                                     scene.intrinsics, scene.background) or config
         return "fast", FastField(config)
     return "nerf", NerfMLP(preset.model)
 

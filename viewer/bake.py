@@ -99,7 +99,7 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
         try:
             with np.load(cache, allow_pickle=False) as data:
                 if str(data["key"]) == key:
-                    return OccupancyGrid(data["grid"], data["center"], float(data["radius"]))
+                    return OccupancyGrid(data["grid"], data["center"], data["radius"])
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             pass  # unreadable or stale: bake again
     log(f"baking an occupancy grid for {path.name} ({resolution}³ cells, {probes} probes "
@@ -109,7 +109,7 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
         with atomic_path(cache) as tmp:
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, key=np.array(key), grid=grid.grid, center=grid.center,
-                                    radius=np.float32(grid.radius))
+                                    radius=np.asarray(grid.radius, np.float32))
         log(f"  {100 * grid.fraction:.1f}% occupied; cached in {cache}")
     except OSError as error:
         log(f"  {100 * grid.fraction:.1f}% occupied; not cached ({cache}: "

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -125,3 +127,26 @@ def test_lookup_split_across_threads_equals_the_exported_single_batch():
     torch.testing.assert_close(split, single, atol=1e-6, rtol=1e-6)
     for a, b in zip(split_grads, single_grads):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-5)
+
+
+def test_box_fitted_to_the_hull_is_smaller_and_keeps_the_object():
+    from train.fast import fit_box_to_hull
+    from train.procedural import procedural_occupancy
+
+    scene = load_scene("procedural", size=32)
+    center, radius = scene.scene_bounds()
+    config = FastConfig(center=tuple(center), radius=radius, occupancy_resolution=32)
+    fitted = fit_box_to_hull(config, scene.images, scene.poses, scene.intrinsics)
+    assert fitted is not None and max(fitted.half_extent) < 0.95 * radius
+    assert min(fitted.half_extent) < 0.85 * radius  # per axis: tighter still along some
+    # every solid point of the scene is inside the new box and, after carving, occupied
+    field = FastField(dataclasses.replace(fitted, resolutions=(2,)))
+    carve_occupancy(field, scene.images, scene.poses, scene.intrinsics)
+    g = torch.Generator().manual_seed(0)
+    candidates = (torch.rand(200_000, 3, generator=g) * 2 - 1) * radius + torch.tensor(center)
+    solid = torch.as_tensor(procedural_occupancy(candidates.numpy()))
+    assert solid.sum() > 1000
+    assert field.occupied(candidates[solid].float()).all()
+    # no hull without a uniform background: the box stays as it was
+    noisy = np.random.default_rng(0).uniform(0.2, 1.0, scene.images.shape).astype(np.float32)
+    assert fit_box_to_hull(config, noisy, scene.poses, scene.intrinsics) is None

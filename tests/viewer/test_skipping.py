@@ -108,3 +108,20 @@ def torch_composite(rgb, sigma, depths):
     r = volumetric_rendering(torch.as_tensor(rgb), torch.as_tensor(sigma),
                              torch.as_tensor(depths).expand(sigma.shape[0], -1))
     return r.rgb.numpy(), r.opacity.numpy()
+
+
+def test_per_axis_box_occupancy_round_trips():
+    """A fitted box has its own half side per axis; the viewer's grid must index it the same."""
+    from export.onnx_export import occupancy_metadata
+
+    scene = load_scene("procedural", size=SIZE)
+    field = FastField(FastConfig(center=(0.05, -0.1, 0.02), radius=(0.3, 0.55, 0.42),
+                                 resolutions=(4,), occupancy_resolution=16))
+    carve_occupancy(field, scene.images, scene.poses, scene.intrinsics)
+    grid = OccupancyGrid.from_metadata({"occupancy": occupancy_metadata(field)})
+    assert 0.05 < grid.fraction < 0.95
+    points = np.random.default_rng(3).uniform(-0.7, 0.7, (20000, 3)).astype(np.float32)
+    np.testing.assert_array_equal(grid.occupied(points),
+                                  field.occupied(torch.as_tensor(points)).numpy())
+    # and the box really is per axis: a point inside along x only for the longer axes
+    assert not grid.occupied(np.array([[0.05 + 0.35, -0.1, 0.02]], np.float32))[0]
