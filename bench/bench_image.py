@@ -4,8 +4,10 @@
     python bench/bench_image.py --max-side 0 --no-baseline  # full 576×448 (long; prints ETA)
 
 The baseline is the handout's loop written out here: encode once, full batch, fp32, Adam.
-Ours is `train.fit_image.fit_image` (bf16 autocast on AMX, fp32 weights and evaluation).
-Both run in the same process, one after the other, so the ratio is what to read.
+Ours is `train.fit_image.fit_image` (bf16 autocast on AMX, fp32 weights and evaluation) at
+--lr (default 1e-3: at the handout's 5e-4, bf16 ends ~0.3 dB below fp32; twice the step size
+makes up for it). Both run in the same process, one after the other, so the ratio is what to
+read. Speed-up = baseline seconds / ours seconds for the same iteration count.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ def main() -> int:
     p.add_argument("--max-side", type=int, default=192, help="0 = full size")
     p.add_argument("--iterations", type=int, default=10_000)
     p.add_argument("--levels", default="0,2,6")
+    p.add_argument("--lr", type=float, default=1e-3, help="our loop's learning rate")
     p.add_argument("--baseline-levels", default="6",
                    help="levels to also run with the plain fp32 loop")
     p.add_argument("--no-baseline", action="store_true")
@@ -69,16 +72,16 @@ def main() -> int:
     print(f"# {args.image.name} at {W}×{H}, {args.iterations} iterations\n# {machine()}")
     rows, results = [], {}
     for L in levels:
-        r = fit_image(target, ImageFitConfig(num_frequencies=L, iterations=args.iterations),
-                      desc=f"ours bf16 L={L}")
+        r = fit_image(target, ImageFitConfig(num_frequencies=L, iterations=args.iterations,
+                                             lr=args.lr), desc=f"ours bf16 L={L}")
         results[L] = r
-        rows.append([f"L={L}", "ours (bf16 autocast)", r.psnr,
+        rows.append([f"L={L}", f"ours (bf16, lr {args.lr:g})", r.psnr,
                      1000 * r.seconds / args.iterations, "", ""])
     if not args.no_baseline:
         for L in [int(v) for v in args.baseline_levels.split(",")]:
             base_psnr, base_seconds = handout_loop(target, L, args.iterations)
             ours = results.get(L)
-            rows.append([f"L={L}", "handout loop (fp32)", base_psnr,
+            rows.append([f"L={L}", "handout loop (fp32, lr 5e-4)", base_psnr,
                          1000 * base_seconds / args.iterations,
                          f"{base_seconds / ours.seconds:.2f}×" if ours else "",
                          f"{ours.psnr - base_psnr:+.2f}" if ours else ""])

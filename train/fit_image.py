@@ -31,8 +31,10 @@ class ImageFitConfig:
     seed: int = 5670
     device: str = "cpu"
     precision: str = "bf16"
-    """Matmul precision while training: bf16 autocast uses AMX on this CPU (weights, Adam and
-    the reported PSNR stay fp32; only the wide middle layer runs in bf16, see _forward). `fp32` is the handout's plain loop."""
+    """Matmul precision while training: `bf16` runs the MLP under bf16 autocast (AMX on this
+    CPU; weights, Adam, the loss and the reported PSNR stay fp32). `fp32` is the handout's
+    plain loop. At the handout's lr, bf16 ends ~0.3 dB lower after 10k iterations at 192 px;
+    lr 1e-3 recovers it (BENCHMARKS.md)."""
     log_every: int = 25
     """Record the PSNR curve every this many iterations."""
 
@@ -77,15 +79,9 @@ def _autocast(precision: str, device: str):
 
 
 def _forward(model: ImageMLP, encoded: torch.Tensor, precision: str, device: str):
-    """The MLP with only the wide middle layer in bf16. bf16 keeps 8 mantissa bits: in the first
-    layer it would quantise the high-frequency encoding before it is used, in the last the
-    colours themselves; both layers are thin, so fp32 there costs little."""
-    if precision == "fp32":
-        return model(encoded)
-    hidden = model.layers[:2](encoded)
+    """The MLP's prediction in fp32; its matmuls in bf16 when `precision` is bf16."""
     with _autocast(precision, device):
-        hidden = model.layers[2:4](hidden)
-    return model.layers[4:](hidden.float())
+        return model(encoded).float()
 
 
 def fit_image(

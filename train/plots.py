@@ -22,7 +22,7 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> None:
 
 def plot_psnr_curves(
     curves: dict[str, Sequence[tuple[float, float]]], path, title: str = "PSNR",
-    xlabel: str = "iteration",
+    xlabel: str = "iteration", log_x: bool = False,
 ) -> None:
     """One line per label: curves = {label: [(x, psnr), ...]}."""
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -30,6 +30,8 @@ def plot_psnr_curves(
         if len(curve):
             xs, ys = zip(*curve)
             ax.plot(xs, ys, label=label)
+    if log_x:
+        ax.set_xscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("PSNR (dB)")
     ax.set_title(title)

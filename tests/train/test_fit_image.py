@@ -37,6 +37,21 @@ def test_positional_encoding_beats_raw_coordinates():
     assert runs[6].curve[-1][0] == 300 and len(runs[6].curve) == 12
 
 
+def test_bf16_loop_keeps_fp32_weights_and_tracks_the_fp32_loop():
+    """bf16 autocast is for the matmuls only: parameters, Adam and the reported PSNR stay
+    fp32, and a short fit lands close to the plain fp32 loop's."""
+    target = high_frequency_image()
+    runs = {p: fit_image(target, ImageFitConfig(iterations=300, lr=5e-3, filter_size=64,
+                                                precision=p), progress=False)
+            for p in ("fp32", "bf16")}
+    assert all(t.dtype == torch.float32 for t in runs["bf16"].model.state_dict().values())
+    assert runs["bf16"].reconstruction.dtype == np.float32
+    assert runs["fp32"].psnr > 20.0
+    assert abs(runs["bf16"].psnr - runs["fp32"].psnr) < 1.5, {p: r.psnr for p, r in runs.items()}
+    # and it really ran in bf16: the two trajectories differ
+    assert runs["bf16"].curve != runs["fp32"].curve
+
+
 def _write_png(path, H=12, W=16):
     Image.fromarray((high_frequency_image(H, W) * 255).astype(np.uint8)).save(path)
 
