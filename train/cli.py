@@ -158,7 +158,11 @@ def _add_scene_parser(sub) -> None:
     p.add_argument("--eval-every", type=_positive_int("--eval-every"))
     p.add_argument("--precision", choices=("fp32", "bf16"))
     p.add_argument("--chunk", type=_positive_int("--chunk"), help="samples per network call")
-    p.add_argument("--width", type=_positive_int("--width"), help="MLP width (handout: 256)")
+    p.add_argument("--width", type=_positive_int("--width"),
+                   help="MLP width (course: 256; fast: its 64-wide density and colour MLPs)")
+    p.add_argument("--background-opacity", type=float, metavar="W",
+                   help="fast preset: L1 weight on the opacity of background pixels' rays "
+                        "(0 = off)")
     p.add_argument("--seed", type=int)
     p.add_argument("--perturb", action=argparse.BooleanOptionalAction, default=None,
                    help="jitter samples inside their bins while training")
@@ -186,8 +190,14 @@ def _run_scene(args) -> int:
     from train.presets import get_preset
 
     preset = get_preset(args.preset)
-    model = dc.replace(preset.model, width=args.width) if args.width else preset.model
+    model = preset.model
+    if args.width:
+        field = "hidden" if hasattr(model, "hidden") else "width"
+        model = dc.replace(model, **{field: args.width})
+    if args.background_opacity is not None and not args.background_opacity >= 0:
+        raise UserError(f"--background-opacity must be >= 0, got {args.background_opacity}")
     preset = preset.replace(
+        background_opacity=args.background_opacity,
         iterations=args.iterations, lr=args.lr, n_samples=args.samples, near=args.near,
         far=args.far, rays_per_batch=args.rays_per_batch, eval_every=args.eval_every,
         precision=args.precision, chunk=args.chunk, seed=args.seed, perturb=args.perturb,

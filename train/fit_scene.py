@@ -185,6 +185,10 @@ def train_scene(
         # from the rest, plus a 5% share of all rays so nothing is excluded outright.
         mask = foreground_mask(scene.images[train_idx], scene.background)
         everything = torch.arange(all_rgb.shape[0])
+        background_ray = None  # pixels that are exactly the background (undilated mask)
+        if mask is not None and preset.background_opacity > 0:
+            background_ray = ~foreground_mask(scene.images[train_idx], scene.background,
+                                              dilate_pixels=0).reshape(-1).to(device)
         if mask is None:
             ray_pool = everything
         else:
@@ -216,6 +220,7 @@ def train_scene(
                initial=start_iteration, total=preset.iterations)
     mean, per_view, renders, iteration = float("nan"), [], [], start_iteration
     for iteration in bar:
+        extra_loss = None
         if preset.rays_per_batch is None:  # the handout: one whole random image
             pick = int(torch.randint(0, len(train_idx), (1,), generator=generator))
             with autocast(preset.precision, device):
@@ -231,12 +236,18 @@ def train_scene(
                                  autocast=autocast(preset.precision, device),
                                  intermediates=False, prune_below=preset.prune_below)
             prediction, target = result.rgb, all_rgb[index]
+            if background_ray is not None:
+                # a background pixel's ray should cross nothing; against a black background a
+                # black, half-opaque fog fits its colour just as well but hides the object
+                # from other views: penalise its opacity (L1)
+                extra_loss = preset.background_opacity * (
+                    result.opacity * background_ray[index]).mean()
         else:
             prediction, target = _ray_batch_step(model, preset, all_rgb, all_origins, all_dirs,
                                                  near, far, generator, device)
         loss = torch.nn.functional.mse_loss(prediction, target)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        (loss if extra_loss is None else loss + extra_loss).backward()
         optimizer.step()
 
         elapsed = elapsed_before + time.perf_counter() - start

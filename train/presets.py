@@ -45,6 +45,9 @@ class ScenePreset:
     prune_below: float | None = None
     """Fast field: skip training samples whose transmittance is below this (early ray
     termination found by a density-only pass); None evaluates every occupied sample."""
+    background_opacity: float = 0.0
+    """Fast field: weight of an L1 penalty on the opacity of rays whose pixel is exactly the
+    uniform background (no floaters that only the training views' background hides)."""
 
     def validate(self) -> None:
         checks = {

@@ -120,7 +120,13 @@ def scene_infer(model, chunk: int = DEFAULT_CHUNK, depths=None,
     if occupancy is None and bake:
         from viewer.bake import cached_occupancy
 
-        occupancy = cached_occupancy(model, base, log=log)
+        try:
+            occupancy = cached_occupancy(model, base, log=log)
+        except Exception as error:  # onnxruntime's errors share no narrower base class
+            # a model that fails to run fails its frames too, and those errors are shown
+            # where the user looks (window title, one-line CLI error)
+            first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            log(f"occupancy baking failed ({first_line[:120]}); rendering without it")
     if occupancy is None and not early_stop:
         return base
     return SkippingInfer(base, depths, occupancy, early_stop or None)

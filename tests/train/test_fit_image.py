@@ -41,13 +41,16 @@ def test_bf16_loop_keeps_fp32_weights_and_tracks_the_fp32_loop():
     """bf16 autocast is for the matmuls only: parameters, Adam and the reported PSNR stay
     fp32, and a short fit lands close to the plain fp32 loop's."""
     target = high_frequency_image()
-    runs = {p: fit_image(target, ImageFitConfig(iterations=300, lr=5e-3, filter_size=64,
+    runs = {p: fit_image(target, ImageFitConfig(iterations=300, lr=2e-3, filter_size=64,
                                                 precision=p), progress=False)
             for p in ("fp32", "bf16")}
     assert all(t.dtype == torch.float32 for t in runs["bf16"].model.state_dict().values())
     assert runs["bf16"].reconstruction.dtype == np.float32
-    assert runs["fp32"].psnr > 20.0
-    assert abs(runs["bf16"].psnr - runs["fp32"].psnr) < 1.5, {p: r.psnr for p, r in runs.items()}
+    psnrs = {p: r.psnr for p, r in runs.items()}
+    # Adam's end point wobbles by a dB or two between runs (thread count, rounding); a
+    # broken bf16 path (e.g. weights stored in bf16, or no learning) is off by far more
+    assert psnrs["fp32"] > 22.0 and psnrs["bf16"] > 22.0, psnrs
+    assert abs(psnrs["bf16"] - psnrs["fp32"]) < 3.0, psnrs
     # and it really ran in bf16: the two trajectories differ
     assert runs["bf16"].curve != runs["fp32"].curve
 

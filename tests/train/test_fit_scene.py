@@ -97,6 +97,8 @@ def test_cli_scene_outputs_and_render(tmp_path):
     (["scene", "procedural", "--samples", "0"], "--samples"),
     (["scene", "procedural", "--preset", "nope"], "--preset"),
     (["render", "nope.pt", "--poses", "x.npz", "--out", "o.npz"], "nope.pt"),
+    (["scene", "procedural", "--preset", "fast", "--background-opacity", "-1"],
+     "--background-opacity"),
 ])
 def test_cli_bad_input(tmp_path, args, message):
     proc = subprocess.run([sys.executable, "-m", "train", *args, "--out", str(tmp_path / "o")]
@@ -106,3 +108,18 @@ def test_cli_bad_input(tmp_path, args, message):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_fast_preset_takes_width_and_background_opacity(tmp_path):
+    """--width sets the fast field's MLP width (its config has no `width`), and the
+    background-opacity weight reaches the stored train config."""
+    data = tmp_path / "scene.npz"
+    assert _cli("make-scene", data, "--size", 16, "--views", 8).returncode == 0
+    out = tmp_path / "fast"
+    proc = _cli("scene", data, "--preset", "fast", "--iterations", 2, "--eval-every", 2,
+                "--rays-per-batch", 64, "--samples", 16, "--width", 16,
+                "--background-opacity", "0.5", "--out", out, "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    payload = load_checkpoint(out / "checkpoint.pt")
+    assert payload["model_config"]["hidden"] == 16
+    assert payload["render_config"]["train_config"]["background_opacity"] == 0.5
