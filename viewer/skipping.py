@@ -47,7 +47,7 @@ class SkippingInfer:
         n_rays = points.shape[0]
         rgb = np.zeros((n_rays, N, 3), np.float32)
         sigma = np.zeros((n_rays, N), np.float32)
-        mask = (self.occupancy.occupied(points) if self.occupancy is not None
+        mask = (self._occupied(points) if self.occupancy is not None
                 else np.ones((n_rays, N), dtype=bool))
         self.evaluated = 0
         if self.early_stop is None:
@@ -66,6 +66,33 @@ class SkippingInfer:
             if not alive.any():
                 break
         return rgb.reshape(-1, 3), sigma.reshape(-1)
+
+    def _occupied(self, points: np.ndarray) -> np.ndarray:
+        """bool [n_rays, N]: `occupancy.occupied` of each sample, computed only for the samples
+        on the part of their ray inside the grid's box (a slab test per ray; the rest cannot
+        be occupied). Exact: the box interval is widened a little and every candidate gets
+        the full per-point test."""
+        n_rays, N = points.shape[:2]
+        grid = self.occupancy
+        if N < 2:
+            return grid.occupied(points)
+        t = self.depths - self.depths[0]
+        p0 = points[:, 0]
+        velocity = (points[:, -1] - p0) / t[-1]  # [n_rays, 3] world units per unit depth
+        half = np.broadcast_to(grid.radius, (3,))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            inverse = 1.0 / velocity
+            a = (grid.center - half - p0) * inverse
+            b = (grid.center + half - p0) * inverse
+            # fmax/fmin skip the NaNs of 0·inf (a ray parallel to a face, starting on it)
+            enter = np.fmax.reduce(np.fmin(a, b), axis=1)
+            leave = np.fmin.reduce(np.fmax(a, b), axis=1)
+        margin = 1e-3 * t[-1]
+        candidates = (t >= (enter - margin)[:, None]) & (t <= (leave + margin)[:, None])
+        mask = np.zeros((n_rays, N), dtype=bool)
+        if candidates.any():
+            mask[candidates] = grid.occupied(points[candidates])
+        return mask
 
     def _evaluate(self, points, directions, mask, rgb_out, sigma_out) -> None:
         count = int(mask.sum())
