@@ -125,3 +125,26 @@ def test_per_axis_box_occupancy_round_trips():
                                   field.occupied(torch.as_tensor(points)).numpy())
     # and the box really is per axis: a point inside along x only for the longer axes
     assert not grid.occupied(np.array([[0.05 + 0.35, -0.1, 0.02]], np.float32))[0]
+
+
+def test_box_clipped_occupancy_equals_the_per_point_lookup():
+    """SkippingInfer tests cells only between each ray's entry into and exit from the grid's
+    box; the mask must equal OccupancyGrid.occupied on every sample, also for rays that start
+    inside the box, run parallel to a face, or miss it."""
+    rng = np.random.default_rng(5)
+    grid = OccupancyGrid(rng.random((16, 16, 16)) < 0.3, center=(0.1, -0.05, 0.2),
+                         radius=(0.3, 0.5, 0.4))
+    depths = np.linspace(0.2, 2.5, 96, dtype=np.float32)
+    n = 400
+    origins = rng.uniform(-1.5, 1.5, (n, 3)).astype(np.float32)
+    origins[:50] = grid.center + rng.uniform(-0.2, 0.2, (50, 3))  # inside the box
+    directions = rng.normal(size=(n, 3)).astype(np.float32)
+    directions[50:100, 1:] = 0.0  # parallel to the x axis
+    directions[100:150, 2] = 0.0  # parallel to the xy plane
+    aim = grid.center + rng.uniform(-0.3, 0.3, (250, 3)) - origins[150:]  # through the box
+    directions[150:] = aim / np.linalg.norm(aim, axis=1, keepdims=True)
+    points = origins[:, None] + depths[None, :, None] * directions[:, None]
+    skipping = SkippingInfer(lambda p, d: (np.zeros_like(p), np.zeros(len(p))), depths, grid)
+    expected = grid.occupied(points)
+    assert expected.sum() > 500 and (~expected).sum() > 500
+    np.testing.assert_array_equal(skipping._occupied(points), expected)
