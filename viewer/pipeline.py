@@ -223,6 +223,17 @@ class ScenePipeline:
             setup = 0.0
             start = time.perf_counter()
             stop = min(first + step, n_rays)
+            infer_rays = getattr(self.infer, "infer_rays", None)
+            if infer_rays is not None:  # e.g. SkippingInfer: builds only the points it needs
+                middle = time.perf_counter()
+                rgb, sigma = infer_rays(origins[first:stop], directions[first:stop])
+                times.rays += middle - start
+                times.inference += time.perf_counter() - middle
+                n_block = stop - first
+                yield SampleBlock(first, np.asarray(rgb, np.float32).reshape(n_block, n_samples, 3),
+                                  np.asarray(sigma, np.float32).reshape(n_block, n_samples),
+                                  self.depths, times)
+                continue
             points = sample_points(origins[first:stop], directions[first:stop], self.depths)
             # every sample sees its ray's raw direction; the graph normalises it
             sample_dirs = np.broadcast_to(directions[first:stop, None, :], points.shape)

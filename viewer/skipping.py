@@ -67,6 +67,73 @@ class SkippingInfer:
                 break
         return rgb.reshape(-1, 3), sigma.reshape(-1)
 
+    def infer_rays(self, origins: np.ndarray, directions: np.ndarray):
+        """The same as `self(sample_points(origins, directions, depths), ...)`, for whole rays:
+        origins, directions [n_rays, 3] -> rgb [n_rays·N, 3], sigma [n_rays·N].
+
+        The pipeline calls this when it exists, so a frame never builds the dense
+        [n_rays, N, 3] points and per-sample directions of which only a few percent reach
+        the network; the points it does build are the same float32 o + t·d, bit for bit.
+        """
+        N = self.n_samples
+        origins = np.asarray(origins, np.float32).reshape(-1, 3)
+        directions = np.asarray(directions, np.float32).reshape(-1, 3)
+        n_rays = origins.shape[0]
+        rgb = np.zeros((n_rays, N, 3), np.float32)
+        sigma = np.zeros((n_rays, N), np.float32)
+        mask = (self._occupied_rays(origins, directions) if self.occupancy is not None
+                else np.ones((n_rays, N), dtype=bool))
+        self.evaluated = 0
+        if self.early_stop is None:
+            self._evaluate_rays(origins, directions, mask, 0, rgb, sigma)
+            return rgb.reshape(-1, 3), sigma.reshape(-1)
+        alive = np.ones(n_rays, dtype=bool)
+        optical = np.zeros(n_rays, np.float64)
+        for start in range(0, N, self.slab):
+            stop = min(start + self.slab, N)
+            self._evaluate_rays(origins, directions, mask[:, start:stop] & alive[:, None],
+                                start, rgb, sigma)
+            optical += (np.maximum(sigma[:, start:stop], 0) * self.deltas[start:stop]).sum(-1)
+            alive &= np.exp(-optical) >= self.early_stop
+            if not alive.any():
+                break
+        return rgb.reshape(-1, 3), sigma.reshape(-1)
+
+    def _points(self, origins, directions, ray, sample):
+        return self.depths[sample, None] * directions[ray] + origins[ray]  # sample_points' o + t·d
+
+    def _occupied_rays(self, origins, directions) -> np.ndarray:
+        """bool [n_rays, N] from whole rays: a slab test finds each ray's depth interval inside
+        the grid's box (widened by 1e-3 of the depth range); only the samples in it are built
+        and looked up."""
+        grid = self.occupancy
+        t = self.depths
+        half = np.broadcast_to(grid.radius, (3,))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            inverse = 1.0 / directions
+            a = (grid.center - half - origins) * inverse
+            b = (grid.center + half - origins) * inverse
+            enter = np.fmax.reduce(np.fmin(a, b), axis=1)  # fmin/fmax skip 0·inf NaNs
+            leave = np.fmin.reduce(np.fmax(a, b), axis=1)
+        margin = 1e-3 * float(t[-1] - t[0]) if len(t) > 1 else np.inf
+        candidates = (t >= (enter - margin)[:, None]) & (t <= (leave + margin)[:, None])
+        ray, sample = np.nonzero(candidates)
+        occupied = grid.occupied(self._points(origins, directions, ray, sample))
+        mask = np.zeros(candidates.shape, dtype=bool)
+        mask[ray[occupied], sample[occupied]] = True
+        return mask
+
+    def _evaluate_rays(self, origins, directions, mask, first_sample, rgb_out, sigma_out):
+        ray, sample = np.nonzero(mask)
+        if ray.size == 0:
+            return
+        sample = sample + first_sample
+        rgb, sigma = self.base_infer(self._points(origins, directions, ray, sample),
+                                     directions[ray])
+        rgb_out[ray, sample] = rgb
+        sigma_out[ray, sample] = np.asarray(sigma).reshape(-1)
+        self.evaluated += int(ray.size)
+
     def _occupied(self, points: np.ndarray) -> np.ndarray:
         """bool [n_rays, N]: `occupancy.occupied` of each sample, computed only for the samples
         on the part of their ray inside the grid's box (a slab test per ray; the rest cannot
