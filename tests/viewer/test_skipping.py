@@ -148,3 +148,32 @@ def test_box_clipped_occupancy_equals_the_per_point_lookup():
     expected = grid.occupied(points)
     assert expected.sum() > 500 and (~expected).sum() > 500
     np.testing.assert_array_equal(skipping._occupied(points), expected)
+
+
+@pytest.mark.parametrize("early_stop", [None, 1e-3])
+def test_infer_rays_equals_the_per_sample_call(early_stop):
+    """The pipeline's whole-ray path must return exactly what the per-sample call returns on
+    the dense points (same points bit for bit, same skipped samples, same early stop)."""
+    from viewer.rays import sample_points
+
+    rng = np.random.default_rng(7)
+    grid = OccupancyGrid(rng.random((12, 12, 12)) < 0.4, center=(0.0, 0.1, -0.1),
+                         radius=(0.4, 0.3, 0.5))
+    depths = np.linspace(0.5, 2.5, 64, dtype=np.float32)
+    origins = rng.uniform(-1.8, 1.8, (300, 3)).astype(np.float32)
+    aim = grid.center + rng.uniform(-0.3, 0.3, (300, 3)) - origins
+    directions = (aim / np.linalg.norm(aim, axis=1, keepdims=True) * 1.3).astype(np.float32)
+
+    def field(points, dirs):  # dense near the box centre, colour from position and direction
+        sigma = 30.0 * np.exp(-8.0 * np.sum((points - grid.center) ** 2, axis=-1)) - 2.0
+        return (0.5 + 0.4 * np.tanh(points + dirs)).astype(np.float32), sigma.astype(np.float32)
+
+    dense = SkippingInfer(field, depths, grid, early_stop=early_stop)
+    points = sample_points(origins, directions, depths)
+    rgb_a, sigma_a = dense(points.reshape(-1, 3),
+                           np.repeat(directions, len(depths), axis=0))
+    rays = SkippingInfer(field, depths, grid, early_stop=early_stop)
+    rgb_b, sigma_b = rays.infer_rays(origins, directions)
+    assert dense.evaluated == rays.evaluated > 1000
+    np.testing.assert_array_equal(sigma_b, sigma_a)
+    np.testing.assert_array_equal(rgb_b, rgb_a)
