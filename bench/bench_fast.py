@@ -245,7 +245,8 @@ def plot_section(args) -> Path:
     out = ROOT / "docs/fast_psnr_vs_time.png"
     log_curves = {k: [(max(t, 1.0), v) for t, v in c] for k, c in curves.items()}
     plot_psnr_curves(log_curves, out, title="lego_100: held-out PSNR (5 views) vs wall time, 2 cores",
-                     xlabel="wall time (s, log scale; evaluation included)", log_x=True)
+                     xlabel="wall time (s, log scale; evaluation included)", log_x=True,
+                     targets={"goal: 25 dB in 5 min": 25.0, "goal: 28 dB in 15 min": 28.0})
     return out
 
 

@@ -22,14 +22,19 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> None:
 
 def plot_psnr_curves(
     curves: dict[str, Sequence[tuple[float, float]]], path, title: str = "PSNR",
-    xlabel: str = "iteration", log_x: bool = False,
+    xlabel: str = "iteration", log_x: bool = False, targets: dict[str, float] | None = None,
 ) -> None:
-    """One line per label: curves = {label: [(x, psnr), ...]}."""
+    """One line per label: curves = {label: [(x, psnr), ...]}; targets = {label: dB} are
+    drawn as dotted horizontal lines (goals)."""
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, curve in curves.items():
         if len(curve):
             xs, ys = zip(*curve)
             ax.plot(xs, ys, label=label)
+    for label, value in (targets or {}).items():
+        ax.axhline(value, color="gray", linestyle=":", linewidth=1)
+        ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"),
+                    textcoords="offset points", xytext=(2, 2), fontsize=8, color="gray")
     if log_x:
         ax.set_xscale("log")
     ax.set_xlabel(xlabel)
@@ -37,7 +42,10 @@ def plot_psnr_curves(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     if len(curves) > 1 or any(curves):
-        ax.legend()
+        if log_x:  # many curves spanning the whole axis: keep the legend off them
+            ax.legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize=8)
+        else:
+            ax.legend()
     save_figure(fig, path)
 
 
