@@ -1,0 +1,18 @@
+"""`make demo`'s job end to end, shortened: train (fast preset) -> export -> headless turntable."""
+
+import numpy as np
+from PIL import Image
+
+from train.demo import run_demo
+
+
+def test_demo_trains_exports_and_writes_a_turntable(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert run_demo(out, seconds=3.0, size=24, window=False, frames=3) == 0
+    for name in ("checkpoint.pt", "model.onnx", "metrics.json", "test_view.png", "orbit.gif"):
+        assert (out / name).is_file(), name
+    with Image.open(out / "orbit.gif") as gif:
+        assert gif.n_frames == 3
+        assert np.asarray(gif.convert("L")).std() > 1.0  # not a blank frame
+    said = capsys.readouterr().out
+    assert "held-out PSNR" in said and str(out / "orbit.gif") in said
