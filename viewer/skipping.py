@@ -10,6 +10,10 @@ parity with the torch reference are untouched.
 - Early termination walks the samples front to back in slabs and stops evaluating a ray once
   its transmittance T falls below `early_stop`: what it could still add is at most T, so the
   colour (and opacity) change by less than `early_stop`.
+
+The pipeline calls `infer_rays(origins, directions)` when an infer has it (this one does):
+then only the samples on each ray's stretch inside the grid's box are built and looked up,
+instead of the dense points of every sample. `__call__` on dense points gives the same result.
 """
 
 from __future__ import annotations
