@@ -72,12 +72,6 @@ def train_section(args) -> list[list]:
     return rows
 
 
-def course_seconds_per_iteration(scene, repeats: int) -> float:
-    from bench.bench_course import seconds_per_iteration
-
-    return seconds_per_iteration(scene, "fp32", repeats)
-
-
 def fast_seconds_per_iteration(scene, steps: int) -> float:
     """Mean s/it of the first `steps` fast-preset iterations from a fresh model (the dearest
     phase: the occupancy grid is still the whole visual hull), after 3 warm-up steps."""
@@ -123,10 +117,11 @@ def fast_seconds_per_iteration(scene, steps: int) -> float:
 
 
 def cost_section(args) -> list[list]:
+    from bench.bench_course import seconds_per_iteration
     from train.data import load_scene
 
     scene = load_scene(DATA / "lego_100.npz")
-    course = course_seconds_per_iteration(scene, args.course_repeats)
+    course = seconds_per_iteration(scene, "fp32", args.course_repeats)  # bench_course's loop
     early = fast_seconds_per_iteration(scene, 50)
     rows = [
         ["course (handout: 1 image = 10 000 rays × 64 samples, fp32)", course, "1.00×"],

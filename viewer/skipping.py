@@ -25,6 +25,18 @@ from export.runtime import OccupancyGrid
 LAST_DELTA = 1e9
 
 
+def box_interval(grid: OccupancyGrid, origins: np.ndarray, directions: np.ndarray):
+    """(enter, leave) [n_rays]: the parameters s at which origins + s·directions enters and
+    leaves the grid's box (slab test; enter > leave when a ray misses it)."""
+    half = np.broadcast_to(grid.radius, (3,))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inverse = 1.0 / directions
+        a = (grid.center - half - origins) * inverse
+        b = (grid.center + half - origins) * inverse
+        # fmax/fmin skip the NaNs of 0·inf (a ray parallel to a face, starting on it)
+        return np.fmax.reduce(np.fmin(a, b), axis=1), np.fmin.reduce(np.fmax(a, b), axis=1)
+
+
 class SkippingInfer:
     """infer(points [n_rays·N, 3], directions [n_rays·N, 3]) -> (rgb, sigma), skipping samples.
 
@@ -112,13 +124,7 @@ class SkippingInfer:
         and looked up."""
         grid = self.occupancy
         t = self.depths
-        half = np.broadcast_to(grid.radius, (3,))
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            inverse = 1.0 / directions
-            a = (grid.center - half - origins) * inverse
-            b = (grid.center + half - origins) * inverse
-            enter = np.fmax.reduce(np.fmin(a, b), axis=1)  # fmin/fmax skip 0·inf NaNs
-            leave = np.fmin.reduce(np.fmax(a, b), axis=1)
+        enter, leave = box_interval(grid, origins, directions)
         margin = 1e-3 * float(t[-1] - t[0]) if len(t) > 1 else np.inf
         candidates = (t >= (enter - margin)[:, None]) & (t <= (leave + margin)[:, None])
         ray, sample = np.nonzero(candidates)
@@ -150,14 +156,7 @@ class SkippingInfer:
         t = self.depths - self.depths[0]
         p0 = points[:, 0]
         velocity = (points[:, -1] - p0) / t[-1]  # [n_rays, 3] world units per unit depth
-        half = np.broadcast_to(grid.radius, (3,))
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            inverse = 1.0 / velocity
-            a = (grid.center - half - p0) * inverse
-            b = (grid.center + half - p0) * inverse
-            # fmax/fmin skip the NaNs of 0·inf (a ray parallel to a face, starting on it)
-            enter = np.fmax.reduce(np.fmin(a, b), axis=1)
-            leave = np.fmin.reduce(np.fmax(a, b), axis=1)
+        enter, leave = box_interval(grid, p0, velocity)
         margin = 1e-3 * t[-1]
         candidates = (t >= (enter - margin)[:, None]) & (t <= (leave + margin)[:, None])
         mask = np.zeros((n_rays, N), dtype=bool)
