@@ -320,3 +320,20 @@ class OccupancyGrid:
         # one flat int32 index and np.take: ~3× faster than 3-array fancy indexing
         flat = (cell[..., 0] * G + cell[..., 1]) * G + cell[..., 2]
         return inside & np.take(self.grid.reshape(-1), flat)
+
+    def occupied_columns(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """`occupied` for points given as three float32 coordinate arrays [n]: the same float32
+        arithmetic per element, so the same answer, but on contiguous columns (the viewer's
+        candidate samples are built that way) instead of strided [n, 3] rows."""
+        G = self.grid.shape[0]
+        radius = np.broadcast_to(self.radius, (3,))
+        flat = np.zeros(np.shape(x), np.int32)
+        inside = np.ones(np.shape(x), bool)
+        for axis, column in enumerate((x, y, z)):
+            u = (np.asarray(column, np.float32) - self.center[axis]) / radius[axis]
+            inside &= np.abs(u) <= 1.0
+            cell = ((u + 1.0) * (0.5 * G)).astype(np.int32)
+            np.clip(cell, 0, G - 1, out=cell)
+            flat *= G
+            flat += cell
+        return inside & np.take(self.grid.reshape(-1), flat)

@@ -97,18 +97,27 @@ class SkippingInfer:
         n_rays = origins.shape[0]
         rgb = np.zeros((n_rays, N, 3), np.float32)
         sigma = np.zeros((n_rays, N), np.float32)
-        mask = (self._occupied_rays(origins, directions) if self.occupancy is not None
-                else np.ones((n_rays, N), dtype=bool))
         self.evaluated = 0
+        if self.occupancy is not None:  # the occupied samples, built and looked up once
+            ray, sample, points = self._occupied_samples(origins, directions)
+        else:
+            ray, sample = np.divmod(np.arange(n_rays * N), N)
+            points = self._points(origins, directions, ray, sample)
         if self.early_stop is None:
-            self._evaluate_rays(origins, directions, mask, 0, rgb, sigma)
+            self._evaluate_samples(points, directions, ray, sample, rgb, sigma)
             return rgb.reshape(-1, 3), sigma.reshape(-1)
+        # front to back, one slab of samples at a time: the samples of slab k are those with
+        # sample index in [k·slab, (k+1)·slab); a stable sort groups them, ray order kept
+        slab_of = sample // self.slab
+        order = np.argsort(slab_of, kind="stable")
+        bounds = np.searchsorted(slab_of[order], np.arange(-(-N // self.slab) + 1))
         alive = np.ones(n_rays, dtype=bool)
         optical = np.zeros(n_rays, np.float64)
-        for start in range(0, N, self.slab):
+        for k, start in enumerate(range(0, N, self.slab)):
             stop = min(start + self.slab, N)
-            self._evaluate_rays(origins, directions, mask[:, start:stop] & alive[:, None],
-                                start, rgb, sigma)
+            part = order[bounds[k]:bounds[k + 1]]
+            part = part[alive[ray[part]]]
+            self._evaluate_samples(points[part], directions, ray[part], sample[part], rgb, sigma)
             optical += (np.maximum(sigma[:, start:stop], 0) * self.deltas[start:stop]).sum(-1)
             alive &= np.exp(-optical) >= self.early_stop
             if not alive.any():
@@ -118,30 +127,41 @@ class SkippingInfer:
     def _points(self, origins, directions, ray, sample):
         return self.depths[sample, None] * directions[ray] + origins[ray]  # sample_points' o + t·d
 
-    def _occupied_rays(self, origins, directions) -> np.ndarray:
-        """bool [n_rays, N] from whole rays: a slab test finds each ray's depth interval inside
-        the grid's box (widened by 1e-3 of the depth range); only the samples in it are built
-        and looked up."""
+    def _occupied_samples(self, origins, directions):
+        """(ray, sample, points) of the occupied samples, in ray-major order.
+
+        A slab test finds each ray's depth interval inside the grid's box (widened by 1e-3 of
+        the depth range): a contiguous run of sample indices per ray, expanded with np.repeat
+        (no [n_rays, N] masks). The candidate points are built one coordinate at a time,
+        o + t·d in float32 exactly as `sample_points`, and looked up column-wise.
+        """
         grid = self.occupancy
         t = self.depths
+        n_rays = origins.shape[0]
         enter, leave = box_interval(grid, origins, directions)
         margin = 1e-3 * float(t[-1] - t[0]) if len(t) > 1 else np.inf
-        candidates = (t >= (enter - margin)[:, None]) & (t <= (leave + margin)[:, None])
-        ray, sample = np.nonzero(candidates)
-        occupied = grid.occupied(self._points(origins, directions, ray, sample))
-        mask = np.zeros(candidates.shape, dtype=bool)
-        mask[ray[occupied], sample[occupied]] = True
-        return mask
+        with np.errstate(invalid="ignore"):
+            # the candidates of a ray: enter − margin <= t <= leave + margin
+            first = np.searchsorted(t, enter - margin, side="left")
+            last = np.searchsorted(t, leave + margin, side="right")
+        counts = np.maximum(last - first, 0)
+        ray = np.repeat(np.arange(n_rays), counts)
+        starts = np.cumsum(counts) - counts  # where each ray's run begins in the flat list
+        sample = np.arange(ray.size) - np.repeat(starts - first, counts)
+        depth = t[sample]
+        columns = [depth * np.repeat(directions[:, k], counts) + np.repeat(origins[:, k], counts)
+                   for k in range(3)]
+        occupied = grid.occupied_columns(*columns)
+        points = np.stack([c[occupied] for c in columns], axis=1)
+        return ray[occupied], sample[occupied], points
 
-    def _evaluate_rays(self, origins, directions, mask, first_sample, rgb_out, sigma_out):
-        ray, sample = np.nonzero(mask)
+    def _evaluate_samples(self, points, directions, ray, sample, rgb_out, sigma_out):
         if ray.size == 0:
             return
-        sample = sample + first_sample
-        rgb, sigma = self.base_infer(self._points(origins, directions, ray, sample),
-                                     directions[ray])
-        rgb_out[ray, sample] = rgb
-        sigma_out[ray, sample] = np.asarray(sigma).reshape(-1)
+        rgb, sigma = self.base_infer(points, directions[ray])
+        flat = ray * self.n_samples + sample  # one flat index: cheaper than 2-D fancy indexing
+        rgb_out.reshape(-1, 3)[flat] = rgb
+        sigma_out.reshape(-1)[flat] = np.asarray(sigma).reshape(-1)
         self.evaluated += int(ray.size)
 
     def _occupied(self, points: np.ndarray) -> np.ndarray:

@@ -163,6 +163,9 @@ def test_infer_rays_equals_the_per_sample_call(early_stop):
     origins = rng.uniform(-1.8, 1.8, (300, 3)).astype(np.float32)
     aim = grid.center + rng.uniform(-0.3, 0.3, (300, 3)) - origins
     directions = (aim / np.linalg.norm(aim, axis=1, keepdims=True) * 1.3).astype(np.float32)
+    origins[:30] = grid.center + rng.uniform(-0.2, 0.2, (30, 3))  # starting inside the box
+    directions[30:60, 1:] = 0.0  # parallel to the x axis (through or beside the box)
+    directions[60:90] = rng.normal(size=(30, 3))  # mostly missing the box
 
     def field(points, dirs):  # dense near the box centre, colour from position and direction
         sigma = 30.0 * np.exp(-8.0 * np.sum((points - grid.center) ** 2, axis=-1)) - 2.0
@@ -177,3 +180,22 @@ def test_infer_rays_equals_the_per_sample_call(early_stop):
     assert dense.evaluated == rays.evaluated > 1000
     np.testing.assert_array_equal(sigma_b, sigma_a)
     np.testing.assert_array_equal(rgb_b, rgb_a)
+
+
+def test_column_lookup_equals_the_row_lookup():
+    """occupied_columns (x, y, z arrays) must give occupied's answer on every point, also on
+    the box faces and cell boundaries, where float rounding decides."""
+    rng = np.random.default_rng(11)
+    for radius in (0.45, (0.3, 0.5, 0.4)):
+        grid = OccupancyGrid(rng.random((8, 8, 8)) < 0.5, center=(0.1, -0.2, 0.05),
+                             radius=radius)
+        half = np.broadcast_to(grid.radius, (3,))
+        cells = rng.integers(-1, 10, (4000, 3)) / 8.0 * 2.0 - 1.0  # cell boundaries, faces
+        points = np.concatenate([
+            rng.uniform(-0.8, 0.8, (20000, 3)),
+            grid.center + cells * half,
+            grid.center + cells * half + rng.choice([-1e-7, 0.0, 1e-7], (4000, 3)),
+        ]).astype(np.float32)
+        expected = grid.occupied(points)
+        assert expected.sum() > 1000 and (~expected).sum() > 1000
+        np.testing.assert_array_equal(grid.occupied_columns(*points.T), expected)
