@@ -188,13 +188,15 @@ def viewer_rows(label, checkpoint: Path, scene, view: int, repeats: int, early_s
         rgb, wall = _best(plain, repeats)
         rows.append([label, "torch, every sample (no occupancy grid)", 1e3 * wall,
                      f"{torch_wall / wall:.2f}×", score(rgb.reshape(H, W, 3).numpy()), "-"])
-    variants = [(None, False), (early_stop, False)]
+    variants = [(None, False, False), (early_stop, False, False)]
     if not isinstance(model, FastField):  # no occupancy grid of its own: bake one
-        variants += [(None, True), (early_stop, True)]
-    for stop, bake in variants:
+        variants += [(None, True, False), (early_stop, True, False)]
+    variants.append((early_stop, not isinstance(model, FastField), True))  # + int8
+    int8_model = open_model(onnx_path, precision="int8")
+    for stop, bake, int8 in variants:
         settings = RenderSettings(early_stop=stop, bake=bake)
         start = time.perf_counter()
-        with HeadlessRenderer(onnx_model, settings) as renderer:
+        with HeadlessRenderer(int8_model if int8 else onnx_model, settings) as renderer:
             setup = time.perf_counter() - start
             renderer.render(pose, 16, 16)  # warm-up: ORT allocations, shader compile
             frame, wall = _best(lambda: renderer.render(pose, H, W, K), repeats)
@@ -203,6 +205,8 @@ def viewer_rows(label, checkpoint: Path, scene, view: int, repeats: int, early_s
             what += f", baked grid ({setup:.1f} s once, cached)"
         if stop is not None:
             what += f", early stop {stop:g}"
+        if int8:
+            what += ", int8 (`--int8`)"
         rows.append([label, what, 1e3 * wall, f"{torch_wall / wall:.2f}×", score(frame.rgb),
                      f"{psnr(float(np.mean((frame.rgb - exact_rgb) ** 2))):.1f}"])
     return rows

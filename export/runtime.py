@@ -173,11 +173,13 @@ def _rows(array, width: int, name: str) -> np.ndarray:
 class OnnxModel:
     """An opened nerf-onnx model: its metadata and an onnxruntime session.
 
-    Attributes: path, metadata (decoded dict), kind, is_image, session, providers (in use).
+    Attributes: path, metadata (decoded dict), kind, is_image, session, providers (in use),
+    precision ("fp32", or "int8" when open_model quantised it).
     """
 
-    def __init__(self, path: Path, session, metadata: dict):
+    def __init__(self, path: Path, session, metadata: dict, precision: str = "fp32"):
         self.path = path
+        self.precision = precision  # "fp32" (the file as written) or "int8" (open_model)
         self.session = session
         self.metadata = metadata
         self.kind: str = metadata["kind"]
@@ -191,7 +193,8 @@ class OnnxModel:
                             f"{self.kind!r} (expected {want[0]} -> {want[1]})")
 
     def __repr__(self) -> str:
-        return f"OnnxModel({str(self.path)!r}, kind={self.kind!r}, providers={self.providers})"
+        return (f"OnnxModel({str(self.path)!r}, kind={self.kind!r}, providers={self.providers}, "
+                f"precision={self.precision!r})")
 
     def _need(self, image: bool, method: str) -> None:
         if self.is_image != image:
@@ -257,18 +260,45 @@ def _check_chunk(chunk: int) -> None:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
 
 
+PRECISIONS = ("fp32", "int8")
+"""`open_model(precision=...)`: the file as written, or its matmuls quantised to int8."""
+
+
+def quantize_int8(path: Path, out_path: Path) -> None:
+    """Write `path` with every Gemm/MatMul dynamically quantised to int8 (onnxruntime's
+    quantize_dynamic: int8 weights per tensor, activations quantised per call). The rest of
+    the graph — encodings, grid lookups, activations — and the metadata stay as they are."""
+    import logging
+
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # it warns that no pre-processing was run: none is needed
+    try:
+        quantize_dynamic(str(path), str(out_path), weight_type=QuantType.QInt8,
+                         op_types_to_quantize=["Gemm", "MatMul"])
+    finally:
+        root.setLevel(level)
+
+
 def open_model(path: str | os.PathLike, provider: str = "cpu",
-               threads: int | None = None) -> OnnxModel:
+               threads: int | None = None, precision: str = "fp32") -> OnnxModel:
     """Validate a nerf-onnx file and build its session.
 
     provider: "cpu" (default), "cuda", ... (see PROVIDERS); unavailable ones fall back to CPU
     with a warning. threads: intra-op threads, default every core this process may use.
+    precision: "fp32" runs the file as written; "int8" quantises its matmuls first (in a
+    temporary file, well under a second; opt-in: ~2× faster for the course MLP on this CPU,
+    the image stays within 0.1 dB — BENCHMARKS.md), the metadata is the file's.
     Graph optimisation is ORT_ENABLE_ALL (fuses Gemm+activation, folds the encoding's constants).
     """
     ort = _onnxruntime()
     path = Path(path)
     if threads is not None and (int(threads) != threads or threads < 1):
         raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.intra_op_num_threads = threads or default_threads()
@@ -276,7 +306,18 @@ def open_model(path: str | os.PathLike, provider: str = "cpu",
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     session = _session(path, resolve_providers(provider), options)
     metadata = _decode(path, session.get_modelmeta().custom_metadata_map)
-    return OnnxModel(path, session, metadata)
+    if precision == "int8":
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="nerf-onnx-int8-") as folder:
+            quantized = Path(folder) / path.name
+            try:
+                quantize_int8(path, quantized)
+            except Exception as error:  # the quantiser raises whatever its passes raise
+                first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+                raise UserError(f"{path}: int8 quantisation failed ({first[:120]})") from None
+            session = _session(quantized, resolve_providers(provider), options)
+    return OnnxModel(path, session, metadata, precision)
 
 
 class OccupancyGrid:

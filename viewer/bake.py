@@ -11,8 +11,9 @@ what it drops is (a) density below `sigma_delta` per sample step inside empty-lo
 and (b) everything outside the box (floaters behind the cameras' scene sphere). bench/
 bench_fast.py measures the PSNR it costs (see BENCHMARKS.md).
 
-The grid is cached next to the ONNX file as `<model>.onnx.occupancy.npz`, keyed by the
-model file's SHA-256 and the bake parameters, so it is baked once per model and rebaked
+The grid is cached next to the ONNX file as `<model>.onnx.occupancy.npz` (an int8 session,
+`nerf-view --int8`, has its own `.int8.occupancy.npz`), keyed by the model file's SHA-256 and
+the bake parameters, so it is baked once per model and rebaked
 when the model changes. A folder that cannot be written just means no cache.
 """
 
@@ -82,9 +83,12 @@ def bake_occupancy(infer, metadata: dict, resolution: int = DEFAULT_RESOLUTION,
     return OccupancyGrid(dilated, center, radius)
 
 
-def cache_path(model_path: str | Path) -> Path:
+def cache_path(model_path: str | Path, precision: str = "fp32") -> Path:
+    """`<model>.onnx.occupancy.npz` (`<model>.onnx.int8.occupancy.npz` for a quantised
+    session, which sees slightly different density)."""
     model_path = Path(model_path)
-    return model_path.with_name(model_path.name + CACHE_SUFFIX)
+    tag = "" if precision == "fp32" else f".{precision}"
+    return model_path.with_name(model_path.name + tag + CACHE_SUFFIX)
 
 
 def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
@@ -94,7 +98,10 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
     baked now (and cached when the folder is writable)."""
     path = Path(model.path)
     key = f"{_file_digest(path)}:{resolution}:{probes}:{sigma_delta:g}"
-    cache = cache_path(path)
+    precision = getattr(model, "precision", "fp32")
+    if precision != "fp32":
+        key += f":{precision}"
+    cache = cache_path(path, precision)
     if cache.is_file():
         try:
             with np.load(cache, allow_pickle=False) as data:

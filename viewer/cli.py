@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="models without an occupancy grid (course NeRF): bake one once, cache "
                         "it next to the model and skip empty space; default: on in the window, "
                         "off headless (exact)")
+    p.add_argument("--int8", action="store_true",
+                   help="quantise the network's matmuls to int8 when loading (opt-in: ~2x "
+                        "faster for the course NeRF on CPU, image within 0.1 dB; little gain "
+                        "for the fast field, whose grid lookups dominate)")
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime provider: cpu (default), cuda, ...")
     p.add_argument("--threads", type=_positive(int, "--threads"),
@@ -182,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
 
     _quiet_onnxruntime()
     try:
-        model = open_model(args.model, provider=args.provider, threads=args.threads)
+        model = open_model(args.model, provider=args.provider, threads=args.threads,
+                           precision="int8" if args.int8 else "fp32")
     except ValueError as error:
         raise UserError(str(error)) from None
     if model.is_image:

@@ -211,3 +211,31 @@ def test_graph_that_does_not_match_its_kind_is_refused(scene_file, tmp_path):
     path = with_metadata(scene_file, tmp_path / "liar.onnx",
                          {"kind": "image", "image_size": [4, 4], "psnr": None})
     one_line_error(runtime.open_model, path, "does not match kind 'image'")
+
+
+def test_int8_quantises_every_matmul_and_keeps_the_contract(scene_file, tmp_path):
+    quantized = tmp_path / "int8.onnx"
+    runtime.quantize_int8(scene_file, quantized)
+    ops = {node.op_type for node in onnx.load(quantized).graph.node}
+    assert "MatMulInteger" in ops and not ops & {"Gemm", "MatMul"}, ops
+    fp32 = runtime.open_model(scene_file)
+    int8 = runtime.open_model(scene_file, precision="int8")
+    assert int8.precision == "int8" and fp32.precision == "fp32"
+    assert int8.metadata == fp32.metadata and int8.kind == "nerf"
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1, 1, (4096, 3)).astype(np.float32)
+    directions = rng.normal(size=(4096, 3)).astype(np.float32)
+    (rgb_a, sigma_a), (rgb_b, sigma_b) = (m.run(points, directions) for m in (fp32, int8))
+    assert np.abs(rgb_b - rgb_a).max() > 0  # it really runs the quantised graph
+    # int8 weights and per-call uint8 activations: ~1 % of each layer's range
+    np.testing.assert_allclose(rgb_b, rgb_a, atol=0.02, rtol=0)
+    np.testing.assert_allclose(sigma_b, sigma_a, atol=0.05 * np.abs(sigma_a).max(), rtol=0)
+
+
+def test_int8_image_model_and_bad_precision(image_file):
+    coords = np.random.default_rng(1).uniform(0, 1, (500, 2)).astype(np.float32)
+    fp32 = runtime.open_model(image_file).run_coords(coords)
+    int8 = runtime.open_model(image_file, precision="int8").run_coords(coords)
+    np.testing.assert_allclose(int8, fp32, atol=0.02, rtol=0)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        runtime.open_model(image_file, precision="fp16")

@@ -81,6 +81,24 @@ def test_grid_is_cached_next_to_the_model_and_rebaked_when_it_changes(tmp_path):
     assert sum("baking" in m for m in messages) == 2
 
 
+def test_an_int8_session_does_not_reuse_the_fp32_bake(tmp_path):
+    """A quantised network sees slightly different density: its grid is keyed apart."""
+    model_file = tmp_path / "model.onnx"
+    model_file.write_bytes(b"model")
+    ball = Ball()
+    cached_occupancy(StubModel(model_file), ball, resolution=8, probes=1, log=lambda m: None)
+    calls = ball.calls
+    quantized = StubModel(model_file)
+    quantized.precision = "int8"
+    cached_occupancy(quantized, ball, resolution=8, probes=1, log=lambda m: None)
+    assert ball.calls > calls
+    assert cache_path(model_file).is_file() and cache_path(model_file, "int8").is_file()
+    calls = ball.calls  # both stay cached: switching back and forth bakes nothing
+    for model in (StubModel(model_file), quantized):
+        cached_occupancy(model, ball, resolution=8, probes=1, log=lambda m: None)
+    assert ball.calls == calls
+
+
 @pytest.mark.parametrize("garbage", [b"", b"not an npz"])
 def test_a_broken_cache_is_rebaked(tmp_path, garbage):
     model_file = tmp_path / "model.onnx"

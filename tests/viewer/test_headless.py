@@ -208,3 +208,15 @@ def test_no_opengl_43_context_is_one_line(models, tmp_path, env):
     assert "llvmpipe" in result.stderr
     assert not out.exists()
 
+
+
+def test_int8_frame_stays_close_to_the_fp32_frame(models, tmp_path, capsys):
+    exact, quantized = tmp_path / "fp32.png", tmp_path / "int8.png"
+    assert view([models["scene"], "--headless", "--out", exact]) == 0
+    assert view([models["scene"], "--headless", "--out", quantized, "--int8"]) == 0
+    a, b = (np.asarray(Image.open(p)).astype(np.float64) / 255 for p in (exact, quantized))
+    agreement = 10 * np.log10(1 / max(np.mean((a - b) ** 2), 1e-12))
+    print(f"int8 vs fp32 frame: {agreement:.1f} dB")
+    # a random NeRF's density is noise, where a 1 % error in σ moves occlusions; a trained
+    # course model's int8 frame is 62 dB from its fp32 frame (BENCHMARKS.md)
+    assert 25 < agreement < 100  # close, and not the fp32 graph again
