@@ -380,6 +380,7 @@ class AppOptions:
     block_samples: int = DEFAULT_BLOCK_SAMPLES
     early_stop: float | None = 1e-3
     bake: bool = True
+    bake_threshold: float | None = None  # None: viewer.bake.DEFAULT_SIGMA_DELTA
     screenshot_dir: Path = Path(".")
     max_frames: int | None = None
     azimuth: float | None = None
@@ -510,7 +511,8 @@ class App:
                                           self.options.samples, self.options.block_samples)
             self.pipeline.infer = scene_infer(self.model, self.options.chunk,
                                               self.pipeline.depths, self.options.early_stop,
-                                              self.options.bake)
+                                              self.options.bake,
+                                              bake_threshold=self.options.bake_threshold)
             self.gpu = GpuStage(self.ctx)
             camera = orbit_camera(self.metadata)  # R returns to the first training pose
             if self.options.radius is not None:
@@ -772,6 +774,8 @@ class App:
 
     def _title(self) -> str:
         parts = [self.options.title, self.model.path.name]
+        if getattr(self.model, "precision", "fp32") != "fp32":
+            parts.append(self.model.precision)  # e.g. int8: say it, it is an approximation
         if self.shown is not None:
             width, height = self.shown.size
             parts += [f"{width}×{height}", f"{1e3 * self.stats.last_seconds:.0f} ms",

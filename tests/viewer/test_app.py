@@ -379,10 +379,11 @@ def test_image_model_window_pans_under_xvfb(models, xvfb, tmp_path):
     result = window(models["image"], xvfb, tmp_path, [
         {"wait": "idle"}, {"screenshot": str(first)},
         {"drag": [10, 10, 30, 20]}, {"scroll": 1, "at": [5, 5]}, {"wait": "idle"},
-        {"screenshot": str(panned)}], "--width", "64", "--height", "48")
+        {"screenshot": str(panned)}], "--width", "64", "--height", "48", "--int8")
     assert result.returncode == 0 and result.stderr == "", result.stderr
     assert int(re.search(r"(\d+) frames rendered", result.stdout).group(1)) >= 2
     assert "64×48" in result.stdout and "1 spp" in result.stdout  # the title at exit
+    assert " · int8 · " in result.stdout  # an approximate mode says so in the title
     a, b = _picture(first), _picture(panned)
     assert a.shape == (48, 64, 3) and np.abs(a - b).mean() > 2
     assert a[..., 0][:, -1].mean() > a[..., 0][:, 0].mean()  # red grows to the right
