@@ -18,6 +18,8 @@ other many times over):
           compositing) of the fast model and of the course model, against the torch render
           of the same view (`one_forward_pass` for the course model, `render_view` for the
           fast field, and a plain all-samples torch render), with the PSNR of each.
+- bake:   the course model's baked occupancy grid at several σδ thresholds (int8, early
+          stop), every held-out view: frame time, PSNR change vs the truth, PSNR vs exact.
 - plot:   held-out PSNR against wall time for both presets (the course curve comes from a
           `bench/bench_course.py --run` metrics.json, see --course-metrics).
 """
@@ -157,6 +159,7 @@ def viewer_rows(label, checkpoint: Path, scene, view: int, repeats: int, early_s
     from train.fit_scene import render_view
     from train.metrics import psnr
     from train.rays import get_rays
+    from viewer.bake import DEFAULT_SIGMA_DELTA
     from viewer.headless import HeadlessRenderer, RenderSettings
 
     payload = load_checkpoint(checkpoint)
@@ -202,7 +205,7 @@ def viewer_rows(label, checkpoint: Path, scene, view: int, repeats: int, early_s
             frame, wall = _best(lambda: renderer.render(pose, H, W, K), repeats)
         what = "viewer (rays + ORT + GLSL)"
         if bake:
-            what += f", baked grid ({setup:.1f} s once, cached)"
+            what += f", baked grid (σδ > {DEFAULT_SIGMA_DELTA:g}; {setup:.1f} s once, cached)"
         if stop is not None:
             what += f", early stop {stop:g}"
         if int8:
@@ -229,6 +232,57 @@ def viewer_section(args) -> list[list]:
     return rows
 
 
+def bake_section(args) -> list[list]:
+    """The course model's baked grid at several σδ thresholds, int8 + early stop (the fastest
+    course viewer), on every held-out view: frame time and PSNR against the exact render."""
+    from export.onnx_export import export_checkpoint
+    from export.runtime import open_model
+    from train.checkpoint import build_model, load_checkpoint
+    from train.data import load_scene
+    from train.fit_scene import render_view
+    from train.metrics import psnr
+    from viewer.bake import bake_occupancy
+    from viewer.headless import HeadlessRenderer, RenderSettings
+    from viewer.pipeline import onnx_infer
+    from viewer.skipping import SkippingInfer
+
+    scene = load_scene(DATA / "lego_100.npz")
+    _, views = split_views(scene.n_views)
+    payload = load_checkpoint(args.course_checkpoint)
+    model = build_model(payload, args.course_checkpoint).eval()
+    config = payload["render_config"]
+    exact = {int(v): render_view(model, scene.poses[v], scene.intrinsics, scene.H, scene.W,
+                                 config["near"], config["far"], config["n_samples"]).rgb.numpy()
+             for v in views}
+
+    def score(a, b):
+        return psnr(float(np.mean((a - b) ** 2)))
+
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        onnx_model = open_model(export_checkpoint(args.course_checkpoint,
+                                                  Path(folder) / "course.onnx"), precision="int8")
+        base = onnx_infer(onnx_model)
+        for threshold in args.bake_thresholds:
+            grid = bake_occupancy(base, onnx_model.metadata, sigma_delta=threshold)
+            with HeadlessRenderer(onnx_model, RenderSettings(early_stop=args.early_stop)) as r:
+                r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid, args.early_stop)
+                r.render(scene.poses[views[0]], 16, 16)
+                walls, deltas, agreement = [], [], []
+                for v in views:
+                    frame, wall = _best(lambda: r.render(scene.poses[v], scene.H, scene.W,
+                                                         scene.intrinsics), args.repeats)
+                    truth = scene.images[v]
+                    walls.append(1e3 * wall)
+                    deltas.append(score(frame.rgb, truth) - score(exact[int(v)], truth))
+                    agreement.append(score(frame.rgb, exact[int(v)]))
+            rows.append([f"{threshold:g}", f"{100 * grid.fraction:.1f} %",
+                         f"{np.mean(walls):.0f} (max {np.max(walls):.0f})",
+                         f"{np.min(deltas):+.3f} … {np.max(deltas):+.3f}",
+                         f"{np.min(agreement):.1f}"])
+    return rows
+
+
 def plot_section(args) -> Path:
     from train.plots import plot_psnr_curves
 
@@ -251,8 +305,8 @@ def plot_section(args) -> Path:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--only", default="train,cost,viewer,plot",
-                   help="comma-separated sections (train, cost, viewer, plot)")
+    p.add_argument("--only", default="train,cost,viewer,bake,plot",
+                   help="comma-separated sections (train, cost, viewer, bake, plot)")
     p.add_argument("--budgets", default="300,900", help="lego training budgets in seconds")
     p.add_argument("--other-budget", type=float, default=300.0,
                    help="budget for the procedural and Blender-200 runs")
@@ -266,6 +320,8 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=3, help="viewer: best of this many frames")
     p.add_argument("--view", type=int, default=0, help="viewer: which (held-out) view")
     p.add_argument("--early-stop", type=float, default=1e-3)
+    p.add_argument("--bake-thresholds", default="1e-4,0.03,0.05,0.1",
+                   help="bake section: σδ thresholds to compare")
     p.add_argument("--fast-checkpoint", type=Path, default=OUT / "lego_100_300s/checkpoint.pt")
     p.add_argument("--course-checkpoint", type=Path,
                    default=ROOT / "bench/out/course_s1/checkpoint.pt")
@@ -273,6 +329,7 @@ def main() -> int:
                    default=ROOT / "bench/out/course_s1/metrics.json")
     args = p.parse_args()
     args.budgets = [float(b) for b in args.budgets.split(",")]
+    args.bake_thresholds = [float(b) for b in args.bake_thresholds.split(",")]
     sections = set(args.only.split(","))
     print(f"# bench_fast: {', '.join(sorted(sections))}\n# {machine()}")
     if "train" in sections:
@@ -286,6 +343,10 @@ def main() -> int:
         rows = viewer_section(args)
         print("\n" + table(["model", "renderer (100×100 frame)", "ms", "speed-up vs torch",
                             "PSNR vs truth", "PSNR vs exact render"], rows))
+    if "bake" in sections:
+        rows = bake_section(args)
+        print("\n" + table(["bake σδ >", "cells occupied", "frame ms (5 views)",
+                            "ΔPSNR vs truth (viewer − exact)", "min PSNR vs exact"], rows))
     if "plot" in sections:
         print(f"\nplot: {plot_section(args)}")
     return 0

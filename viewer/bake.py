@@ -31,8 +31,11 @@ from export.runtime import OccupancyGrid
 CACHE_SUFFIX = ".occupancy.npz"
 DEFAULT_RESOLUTION = 64
 DEFAULT_PROBES = 8
-DEFAULT_SIGMA_DELTA = 1e-4
-"""A probe counts as occupied when σ · δ (δ: the model's sample spacing) exceeds this."""
+DEFAULT_SIGMA_DELTA = 0.05
+"""A probe counts as occupied when σ · δ (δ: the model's sample spacing; α ≈ σδ per sample)
+exceeds this (`nerf-view --bake-threshold`). Measured on the course model (BENCHMARKS.md):
+1e-4 keeps 47.7 % of the cells, 0.05 keeps 23 % and halves the frame; what it drops is thin
+fog, which raises PSNR vs the truth by 0 to +0.15 dB (35–50 dB from the exact frame)."""
 
 
 def _file_digest(path: Path) -> str:

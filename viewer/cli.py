@@ -90,10 +90,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--early-stop", type=float, default=None, metavar="T",
                    help="stop a ray once its transmittance < T (colour error < T); "
                         "default: off headless (exact), 1e-3 in the window; 0 = off")
+    from viewer.bake import DEFAULT_SIGMA_DELTA
+
     p.add_argument("--bake", action=argparse.BooleanOptionalAction, default=None,
                    help="models without an occupancy grid (course NeRF): bake one once, cache "
                         "it next to the model and skip empty space; default: on in the window, "
                         "off headless (exact)")
+    p.add_argument("--bake-threshold", type=_positive(float, "--bake-threshold"), metavar="A",
+                   help="baked cells count as occupied where some probe has σ·δ > A (≈ opacity "
+                        f"per sample; default {DEFAULT_SIGMA_DELTA:g}, drops faint fog; 1e-4 "
+                        "keeps nearly all)")
     p.add_argument("--int8", action="store_true",
                    help="quantise the network's matmuls to int8 when loading (opt-in: ~2x "
                         "faster for the course NeRF on CPU, image within 0.1 dB; little gain "
@@ -149,7 +155,7 @@ def _headless(args, model, poses: dict | None) -> None:
     if args.early_stop is not None and not 0 <= args.early_stop < 1:
         raise UserError(f"--early-stop must be in [0, 1), got {args.early_stop}")
     settings = RenderSettings(args.chunk, args.samples, args.block, args.early_stop or None,
-                              bool(args.bake))
+                              bool(args.bake), args.bake_threshold)
     if args.poses:
         headless.render_poses(model, poses, args.out, args.width, args.height, settings,
                               progress=not args.quiet)
@@ -209,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
                          screenshot_dir=args.screenshot_dir, max_frames=args.max_frames,
                          azimuth=args.azimuth, elevation=args.elevation, radius=args.radius,
                          early_stop=1e-3 if args.early_stop is None else (args.early_stop or None),
-                         bake=True if args.bake is None else args.bake)
+                         bake=True if args.bake is None else args.bake,
+                         bake_threshold=args.bake_threshold)
     stats = run_app(model, options, script)
     print(f"nerf-view: {stats.frames} frames rendered; last title: {stats.title}")
     if stats.errors:  # they were shown in the title; repeat them where a log can see them

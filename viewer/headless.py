@@ -113,6 +113,8 @@ class RenderSettings:
     bake: bool = False
     """Models without an occupancy grid (the course NeRF): bake one and skip empty space
     (viewer/bake.py; approximate, so off by default here)."""
+    bake_threshold: float | None = None
+    """σδ above which a baked cell counts as occupied (None: viewer.bake.DEFAULT_SIGMA_DELTA)."""
 
 
 class HeadlessRenderer:
@@ -130,7 +132,8 @@ class HeadlessRenderer:
         self.pipeline = ScenePipeline(model.metadata, onnx_infer(model, settings.chunk),
                                       settings.samples, settings.block_samples)
         self.pipeline.infer = scene_infer(model, settings.chunk, self.pipeline.depths,
-                                          settings.early_stop, settings.bake)
+                                          settings.early_stop, settings.bake,
+                                          bake_threshold=settings.bake_threshold)
         self._own_ctx = ctx is None
         self.ctx = create_context(require=430) if ctx is None else ctx
         self.gpu = GpuStage(self.ctx)

@@ -38,6 +38,21 @@ def test_baked_grid_covers_the_ball_and_little_else():
     assert 0.05 < grid.fraction < 0.35
 
 
+class FoggyBall(Ball):
+    """The ball plus a faint fog everywhere: σδ = 0.01 per sample step (δ = 2/64)."""
+
+    def __call__(self, points, directions):
+        rgb, sigma = super().__call__(points, directions)
+        return rgb, sigma + np.float32(0.01 * 64 / 2)
+
+
+def test_the_threshold_drops_faint_fog_and_keeps_the_ball():
+    default = bake_occupancy(FoggyBall(), METADATA, resolution=16, probes=2)  # σδ > 0.05
+    assert 0.05 < default.fraction < 0.35  # the ball and its dilation, not the fog
+    assert bake_occupancy(FoggyBall(), METADATA, resolution=16, probes=2,
+                          sigma_delta=1e-4).fraction == 1.0  # a low threshold keeps the fog
+
+
 def test_skipping_with_a_baked_grid_drops_no_sample_with_density():
     ball = Ball()
     grid = bake_occupancy(ball, METADATA, resolution=24, probes=4)

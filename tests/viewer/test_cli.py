@@ -56,6 +56,7 @@ def test_help_lists_the_modes_and_controls(capsys):
     (["m.onnx", "--width", "0"], "--width must be > 0"),
     (["m.onnx", "--turntable", "many"], "--turntable needs an integer"),
     (["m.onnx", "--azimuth", "nan"], "--azimuth must be finite"),
+    (["m.onnx", "--bake-threshold", "0"], "--bake-threshold must be > 0"),
 ])
 def test_impossible_options_are_one_line_usage_errors(capsys, argv, fragment):
     with pytest.raises(SystemExit) as exit_info:
