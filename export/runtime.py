@@ -304,19 +304,22 @@ def open_model(path: str | os.PathLike, provider: str = "cpu",
     options.intra_op_num_threads = threads or default_threads()
     options.inter_op_num_threads = 1  # one chain of Gemms: nothing to run side by side
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    session = _session(path, resolve_providers(provider), options)
-    metadata = _decode(path, session.get_modelmeta().custom_metadata_map)
-    if precision == "int8":
-        import tempfile
+    providers = resolve_providers(provider)
+    if precision == "fp32":
+        session = _session(path, providers, options)
+        return OnnxModel(path, session,
+                         _decode(path, session.get_modelmeta().custom_metadata_map))
+    import tempfile
 
-        with tempfile.TemporaryDirectory(prefix="nerf-onnx-int8-") as folder:
-            quantized = Path(folder) / path.name
-            try:
-                quantize_int8(path, quantized)
-            except Exception as error:  # the quantiser raises whatever its passes raise
-                first = (str(error).strip().splitlines() or [type(error).__name__])[0]
-                raise UserError(f"{path}: int8 quantisation failed ({first[:120]})") from None
-            session = _session(quantized, resolve_providers(provider), options)
+    metadata = read_metadata(path)  # a file that is not ours fails here, not in the quantiser
+    with tempfile.TemporaryDirectory(prefix="nerf-onnx-int8-") as folder:
+        quantized = Path(folder) / path.name
+        try:
+            quantize_int8(path, quantized)
+        except Exception as error:  # the quantiser raises whatever its passes raise
+            first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            raise UserError(f"{path}: int8 quantisation failed ({first[:120]})") from None
+        session = _session(quantized, providers, options)
     return OnnxModel(path, session, metadata, precision)
 
 

@@ -101,10 +101,7 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
     baked now (and cached when the folder is writable)."""
     path = Path(model.path)
     key = f"{_file_digest(path)}:{resolution}:{probes}:{sigma_delta:g}"
-    precision = getattr(model, "precision", "fp32")
-    if precision != "fp32":
-        key += f":{precision}"
-    cache = cache_path(path, precision)
+    cache = cache_path(path, getattr(model, "precision", "fp32"))  # int8: a file of its own
     if cache.is_file():
         try:
             with np.load(cache, allow_pickle=False) as data:

@@ -60,28 +60,11 @@ class SkippingInfer:
         N = self.n_samples
         points = points.reshape(-1, N, 3)
         directions = directions.reshape(-1, N, 3)
-        n_rays = points.shape[0]
-        rgb = np.zeros((n_rays, N, 3), np.float32)
-        sigma = np.zeros((n_rays, N), np.float32)
         mask = (self._occupied(points) if self.occupancy is not None
-                else np.ones((n_rays, N), dtype=bool))
-        self.evaluated = 0
-        if self.early_stop is None:
-            self._evaluate(points, directions, mask, rgb, sigma)
-            return rgb.reshape(-1, 3), sigma.reshape(-1)
-
-        alive = np.ones(n_rays, dtype=bool)
-        optical = np.zeros(n_rays, np.float64)
-        for start in range(0, N, self.slab):
-            stop = min(start + self.slab, N)
-            part = mask[:, start:stop] & alive[:, None]
-            self._evaluate(points[:, start:stop], directions[:, start:stop], part,
-                           rgb[:, start:stop], sigma[:, start:stop])
-            optical += (np.maximum(sigma[:, start:stop], 0) * self.deltas[start:stop]).sum(-1)
-            alive &= np.exp(-optical) >= self.early_stop
-            if not alive.any():
-                break
-        return rgb.reshape(-1, 3), sigma.reshape(-1)
+                else np.ones(points.shape[:2], dtype=bool))
+        ray, sample = np.nonzero(mask)  # ray-major, as _march expects
+        return self._march(points.shape[0], ray, sample, points[ray, sample],
+                           lambda part: directions[ray[part], sample[part]])
 
     def infer_rays(self, origins: np.ndarray, directions: np.ndarray):
         """The same as `self(sample_points(origins, directions, depths), ...)`, for whole rays:
@@ -95,19 +78,28 @@ class SkippingInfer:
         origins = np.asarray(origins, np.float32).reshape(-1, 3)
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
         n_rays = origins.shape[0]
-        rgb = np.zeros((n_rays, N, 3), np.float32)
-        sigma = np.zeros((n_rays, N), np.float32)
-        self.evaluated = 0
         if self.occupancy is not None:  # the occupied samples, built and looked up once
             ray, sample, points = self._occupied_samples(origins, directions)
         else:
             ray, sample = np.divmod(np.arange(n_rays * N), N)
             points = self._points(origins, directions, ray, sample)
-        if self.early_stop is None:
-            self._evaluate_samples(points, directions, ray, sample, rgb, sigma)
+        return self._march(n_rays, ray, sample, points, lambda part: directions[ray[part]])
+
+    def _march(self, n_rays, ray, sample, points, directions_of):
+        """Evaluate the listed samples (ray, sample, points [k, 3]; ray-major order) and
+        scatter them into dense rgb [n_rays·N, 3], sigma [n_rays·N]. directions_of(indices
+        into the list) -> their directions [m, 3].
+
+        With early_stop: front to back, one slab of samples at a time (the samples of slab k
+        have sample index in [k·slab, (k+1)·slab); a stable sort groups them, ray order
+        kept), dropping the rays whose transmittance fell below early_stop."""
+        N = self.n_samples
+        rgb = np.zeros((n_rays, N, 3), np.float32)
+        sigma = np.zeros((n_rays, N), np.float32)
+        self.evaluated = 0
+        if self.early_stop is None:  # all of them (a slice: no copy)
+            self._evaluate_samples(slice(None), ray, sample, points, directions_of, rgb, sigma)
             return rgb.reshape(-1, 3), sigma.reshape(-1)
-        # front to back, one slab of samples at a time: the samples of slab k are those with
-        # sample index in [k·slab, (k+1)·slab); a stable sort groups them, ray order kept
         slab_of = sample // self.slab
         order = np.argsort(slab_of, kind="stable")
         bounds = np.searchsorted(slab_of[order], np.arange(-(-N // self.slab) + 1))
@@ -117,7 +109,7 @@ class SkippingInfer:
             stop = min(start + self.slab, N)
             part = order[bounds[k]:bounds[k + 1]]
             part = part[alive[ray[part]]]
-            self._evaluate_samples(points[part], directions, ray[part], sample[part], rgb, sigma)
+            self._evaluate_samples(part, ray, sample, points, directions_of, rgb, sigma)
             optical += (np.maximum(sigma[:, start:stop], 0) * self.deltas[start:stop]).sum(-1)
             alive &= np.exp(-optical) >= self.early_stop
             if not alive.any():
@@ -155,14 +147,15 @@ class SkippingInfer:
         points = np.stack([c[occupied] for c in columns], axis=1)
         return ray[occupied], sample[occupied], points
 
-    def _evaluate_samples(self, points, directions, ray, sample, rgb_out, sigma_out):
-        if ray.size == 0:
+    def _evaluate_samples(self, part, ray, sample, points, directions_of, rgb_out, sigma_out):
+        """Run the network on the listed samples `part` (indices or a slice of the list)."""
+        flat = ray[part] * self.n_samples + sample[part]  # cheaper than 2-D fancy indexing
+        if flat.size == 0:
             return
-        rgb, sigma = self.base_infer(points, directions[ray])
-        flat = ray * self.n_samples + sample  # one flat index: cheaper than 2-D fancy indexing
+        rgb, sigma = self.base_infer(np.ascontiguousarray(points[part]), directions_of(part))
         rgb_out.reshape(-1, 3)[flat] = rgb
         sigma_out.reshape(-1)[flat] = np.asarray(sigma).reshape(-1)
-        self.evaluated += int(ray.size)
+        self.evaluated += int(flat.size)
 
     def _occupied(self, points: np.ndarray) -> np.ndarray:
         """bool [n_rays, N]: `occupancy.occupied` of each sample, computed only for the samples
@@ -183,13 +176,3 @@ class SkippingInfer:
         if candidates.any():
             mask[candidates] = grid.occupied(points[candidates])
         return mask
-
-    def _evaluate(self, points, directions, mask, rgb_out, sigma_out) -> None:
-        count = int(mask.sum())
-        if count == 0:
-            return
-        rgb, sigma = self.base_infer(np.ascontiguousarray(points[mask]),
-                                     np.ascontiguousarray(directions[mask]))
-        rgb_out[mask] = rgb
-        sigma_out[mask] = np.asarray(sigma).reshape(-1)
-        self.evaluated += count
