@@ -163,6 +163,9 @@ def _add_scene_parser(sub) -> None:
     p.add_argument("--background-opacity", type=float, metavar="W",
                    help="fast preset: L1 weight on the opacity of background pixels' rays "
                         "(0 = off)")
+    p.add_argument("--tv-weight", type=float, metavar="W",
+                   help="fast preset: weight of the total-variation penalty on its feature "
+                        "grids (0 = off)")
     p.add_argument("--seed", type=int)
     p.add_argument("--perturb", action=argparse.BooleanOptionalAction, default=None,
                    help="jitter samples inside their bins while training")
@@ -194,10 +197,12 @@ def _run_scene(args) -> int:
     if args.width:
         field = "hidden" if hasattr(model, "hidden") else "width"
         model = dc.replace(model, **{field: args.width})
-    if args.background_opacity is not None and not args.background_opacity >= 0:
-        raise UserError(f"--background-opacity must be >= 0, got {args.background_opacity}")
+    for option, value in (("--background-opacity", args.background_opacity),
+                          ("--tv-weight", args.tv_weight)):
+        if value is not None and not value >= 0:
+            raise UserError(f"{option} must be >= 0, got {value}")
     preset = preset.replace(
-        background_opacity=args.background_opacity,
+        background_opacity=args.background_opacity, tv_weight=args.tv_weight,
         iterations=args.iterations, lr=args.lr, n_samples=args.samples, near=args.near,
         far=args.far, rays_per_batch=args.rays_per_batch, eval_every=args.eval_every,
         precision=args.precision, chunk=args.chunk, seed=args.seed, perturb=args.perturb,

@@ -129,6 +129,32 @@ class FastField(nn.Module):
 
     forward = forward_raw
 
+    # -- regularisation ---------------------------------------------------------------
+    def total_variation(self, n_cells: int, generator: torch.Generator | None = None):
+        """Σ over levels and axes of the mean squared difference between a cell's features
+        and its neighbour along that axis, estimated (unbiased) on `n_cells` random cells per
+        level and axis (Plenoxels' stochastic TV). A full pass over the finest grid would cost
+        ~1/3 of a training step.
+
+        Cells no training ray constrains are otherwise free to take any value, and novel
+        views see them as noise; TV pulls them towards their neighbours.
+        """
+        total = 0.0
+        for g in self.grids:
+            r = g.shape[-1]
+            flat = g.reshape(g.shape[1], -1)  # [features, r³], index (d · r + h) · r + w
+            # per axis: cells whose coordinate along it has a successor (< r − 1)
+            limit = torch.full((3, 3, 1), float(r))
+            limit[[0, 1, 2], [0, 1, 2]] = r - 1.0
+            cell = (torch.rand((3, 3, n_cells), generator=generator) * limit).long()
+            index = (cell[:, 0] * r + cell[:, 1]) * r + cell[:, 2]  # [axis, n]
+            neighbour = index + torch.tensor([[r * r], [r], [1]])
+            # one gather per level (cells and neighbours together): one sparse backward
+            values = flat.index_select(1, torch.cat((index, neighbour)).reshape(-1))
+            here, there = values.reshape(-1, 2, 3 * n_cells).unbind(1)
+            total = total + 3.0 * (there - here).square().mean()
+        return total
+
     # -- occupancy --------------------------------------------------------------------
     def occupied(self, points: torch.Tensor) -> torch.Tensor:
         """bool [...] for world points [..., 3]: inside the box and in an occupied cell."""

@@ -242,6 +242,9 @@ def train_scene(
                 # from other views: penalise its opacity (L1)
                 extra_loss = preset.background_opacity * (
                     result.opacity * background_ray[index]).mean()
+            if preset.tv_weight > 0:
+                tv = preset.tv_weight * model.total_variation(preset.tv_cells, generator)
+                extra_loss = tv if extra_loss is None else extra_loss + tv
         else:
             prediction, target = _ray_batch_step(model, preset, all_rgb, all_origins, all_dirs,
                                                  near, far, generator, device)

@@ -48,6 +48,11 @@ class ScenePreset:
     background_opacity: float = 0.0
     """Fast field: weight of an L1 penalty on the opacity of rays whose pixel is exactly the
     uniform background (no floaters that only the training views' background hides)."""
+    tv_weight: float = 0.0
+    """Fast field: weight of a total-variation penalty on the feature grids (smooths cells
+    the training rays leave unconstrained, which novel views would see as noise)."""
+    tv_cells: int = 2**15
+    """Fast field: random cells per grid level that estimate the TV penalty each step."""
 
     def validate(self) -> None:
         checks = {

@@ -150,3 +150,41 @@ def test_box_fitted_to_the_hull_is_smaller_and_keeps_the_object():
     # no hull without a uniform background: the box stays as it was
     noisy = np.random.default_rng(0).uniform(0.2, 1.0, scene.images.shape).astype(np.float32)
     assert fit_box_to_hull(config, noisy, scene.poses, scene.intrinsics) is None
+
+
+def _exact_total_variation(field):
+    """Σ over levels of the mean squared difference to the +x, +y, +z neighbour (each axis's
+    mean over the cells that have one), the quantity `total_variation` estimates."""
+    total = 0.0
+    for g in field.grids:
+        g = g.detach()[0]
+        total += sum(float(torch.diff(g, dim=axis).square().mean()) for axis in (1, 2, 3))
+    return total
+
+
+def test_total_variation_estimates_the_grid_smoothness():
+    """A constant grid has none; on rough random grids the random-cell estimate matches the
+    full sum (rtol 2 %: 2^16 cells per level), and its gradient reaches every level."""
+    field = FastField(FastConfig(resolutions=(8, 12, 20)))
+    with torch.no_grad():
+        for g in field.grids:
+            g.fill_(0.3)
+    g = torch.Generator().manual_seed(0)
+    assert field.total_variation(1024, g).item() == 0.0
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.copy_(torch.randn(grid.shape, generator=g) * torch.linspace(0.5, 2.0, grid.shape[-1]))
+    estimate = field.total_variation(2**16, g)
+    np.testing.assert_allclose(estimate.item(), _exact_total_variation(field), rtol=0.02)
+    estimate.backward()
+    assert all(grid.grad is not None and grid.grad.abs().sum() > 0 for grid in field.grids)
+
+
+def test_total_variation_weight_smooths_cells_no_ray_constrains():
+    """Training with the TV penalty leaves the grids smoother than without it (same seed)."""
+    scene = load_scene("procedural", size=24)
+    preset = get_preset("fast").replace(iterations=30, eval_every=30, rays_per_batch=512,
+                                        n_samples=32)
+    plain = train_scene(scene, preset, progress=False).model
+    smooth = train_scene(scene, preset.replace(tv_weight=1.0), progress=False).model
+    assert _exact_total_variation(smooth) < 0.5 * _exact_total_variation(plain)
