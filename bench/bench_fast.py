@@ -18,8 +18,9 @@ other many times over):
           compositing) of the fast model and of the course model, against the torch render
           of the same view (`one_forward_pass` for the course model, `render_view` for the
           fast field, and a plain all-samples torch render), with the PSNR of each.
-- bake:   the course model's baked occupancy grid at several σδ thresholds (int8, early
-          stop), every held-out view: frame time, PSNR change vs the truth, PSNR vs exact.
+- bake:   the course model's baked occupancy grid and the fast model's refined one at several
+          σδ thresholds (int8, early stop), every held-out view: frame time, PSNR change vs
+          the truth, PSNR vs exact.
 - plot:   held-out PSNR against wall time for both presets (the course curve comes from a
           `bench/bench_course.py --run` metrics.json, see --course-metrics).
 """
@@ -159,7 +160,7 @@ def viewer_rows(label, checkpoint: Path, scene, view: int, repeats: int, early_s
     from train.fit_scene import render_view
     from train.metrics import psnr
     from train.rays import get_rays
-    from viewer.bake import DEFAULT_SIGMA_DELTA
+    from viewer.bake import DEFAULT_SIGMA_DELTA, REFINE_SIGMA_DELTA
     from viewer.headless import HeadlessRenderer, RenderSettings
 
     payload = load_checkpoint(checkpoint)
@@ -191,21 +192,30 @@ def viewer_rows(label, checkpoint: Path, scene, view: int, repeats: int, early_s
         rgb, wall = _best(plain, repeats)
         rows.append([label, "torch, every sample (no occupancy grid)", 1e3 * wall,
                      f"{torch_wall / wall:.2f}×", score(rgb.reshape(H, W, 3).numpy()), "-"])
+    fast = isinstance(model, FastField)
+    # (early stop, bake, int8); bake: a model without a grid gets one, the fast field's own
+    # is refined (viewer/bake.py)
     variants = [(None, False, False), (early_stop, False, False)]
-    if not isinstance(model, FastField):  # no occupancy grid of its own: bake one
-        variants += [(None, True, False), (early_stop, True, False)]
-    variants.append((early_stop, not isinstance(model, FastField), True))  # + int8
+    if not fast:
+        variants.append((None, True, False))
+    variants += [(early_stop, True, False), (early_stop, True, True)]
+    if fast:
+        variants.append((early_stop, False, True))
     int8_model = open_model(onnx_path, precision="int8")
+    bake_seconds = {}  # precision -> the first (uncached) bake's time
     for stop, bake, int8 in variants:
         settings = RenderSettings(early_stop=stop, bake=bake)
         start = time.perf_counter()
         with HeadlessRenderer(int8_model if int8 else onnx_model, settings) as renderer:
-            setup = time.perf_counter() - start
+            if bake:
+                bake_seconds.setdefault(int8, time.perf_counter() - start)
             renderer.render(pose, 16, 16)  # warm-up: ORT allocations, shader compile
             frame, wall = _best(lambda: renderer.render(pose, H, W, K), repeats)
         what = "viewer (rays + ORT + GLSL)"
         if bake:
-            what += f", baked grid (σδ > {DEFAULT_SIGMA_DELTA:g}; {setup:.1f} s once, cached)"
+            kind, threshold = (("refined grid", REFINE_SIGMA_DELTA) if fast
+                               else ("baked grid", DEFAULT_SIGMA_DELTA))
+            what += f", {kind} (σδ > {threshold:g}; baked once in {bake_seconds[int8]:.1f} s)"
         if stop is not None:
             what += f", early stop {stop:g}"
         if int8:
@@ -233,53 +243,67 @@ def viewer_section(args) -> list[list]:
 
 
 def bake_section(args) -> list[list]:
-    """The course model's baked grid at several σδ thresholds, int8 + early stop (the fastest
-    course viewer), on every held-out view: frame time and PSNR against the exact render."""
+    """Each model's baked grid at several σδ thresholds (the course model: baked; the fast
+    field: its own grid refined), int8 + early stop (the fastest viewer), on every held-out
+    view: frame time and PSNR against the truth and the exact render."""
     from export.onnx_export import export_checkpoint
-    from export.runtime import open_model
+    from export.runtime import OccupancyGrid, open_model
     from train.checkpoint import build_model, load_checkpoint
     from train.data import load_scene
     from train.fit_scene import render_view
     from train.metrics import psnr
-    from viewer.bake import bake_occupancy
+    from viewer.bake import bake_occupancy, refine_occupancy
     from viewer.headless import HeadlessRenderer, RenderSettings
     from viewer.pipeline import onnx_infer
     from viewer.skipping import SkippingInfer
 
     scene = load_scene(DATA / "lego_100.npz")
     _, views = split_views(scene.n_views)
-    payload = load_checkpoint(args.course_checkpoint)
-    model = build_model(payload, args.course_checkpoint).eval()
-    config = payload["render_config"]
-    exact = {int(v): render_view(model, scene.poses[v], scene.intrinsics, scene.H, scene.W,
-                                 config["near"], config["far"], config["n_samples"]).rgb.numpy()
-             for v in views}
 
     def score(a, b):
         return psnr(float(np.mean((a - b) ** 2)))
 
     rows = []
-    with tempfile.TemporaryDirectory() as folder:
-        onnx_model = open_model(export_checkpoint(args.course_checkpoint,
-                                                  Path(folder) / "course.onnx"), precision="int8")
-        base = onnx_infer(onnx_model)
-        for threshold in args.bake_thresholds:
-            grid = bake_occupancy(base, onnx_model.metadata, sigma_delta=threshold)
-            with HeadlessRenderer(onnx_model, RenderSettings(early_stop=args.early_stop)) as r:
-                r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid, args.early_stop)
-                r.render(scene.poses[views[0]], 16, 16)
-                walls, deltas, agreement = [], [], []
-                for v in views:
-                    frame, wall = _best(lambda: r.render(scene.poses[v], scene.H, scene.W,
-                                                         scene.intrinsics), args.repeats)
-                    truth = scene.images[v]
-                    walls.append(1e3 * wall)
-                    deltas.append(score(frame.rgb, truth) - score(exact[int(v)], truth))
-                    agreement.append(score(frame.rgb, exact[int(v)]))
-            rows.append([f"{threshold:g}", f"{100 * grid.fraction:.1f} %",
-                         f"{np.mean(walls):.0f} (max {np.max(walls):.0f})",
-                         f"{np.min(deltas):+.3f} … {np.max(deltas):+.3f}",
-                         f"{np.min(agreement):.1f}"])
+    for label, checkpoint, thresholds in (("fast", args.fast_checkpoint, args.refine_thresholds),
+                                          ("course", args.course_checkpoint,
+                                           args.bake_thresholds)):
+        if not checkpoint.is_file():
+            print(f"skipping the {label} bake rows: no checkpoint at {checkpoint}")
+            continue
+        payload = load_checkpoint(checkpoint)
+        model = build_model(payload, checkpoint).eval()
+        config = payload["render_config"]
+        exact = {int(v): render_view(model, scene.poses[v], scene.intrinsics, scene.H, scene.W,
+                                     config["near"], config["far"],
+                                     config["n_samples"]).rgb.numpy()
+                 for v in views}
+        with tempfile.TemporaryDirectory() as folder:
+            onnx_model = open_model(export_checkpoint(checkpoint, Path(folder) / f"{label}.onnx"),
+                                    precision="int8")
+            base = onnx_infer(onnx_model)
+            own = OccupancyGrid.from_metadata(onnx_model.metadata)
+            for threshold in thresholds:
+                if own is None:
+                    grid = bake_occupancy(base, onnx_model.metadata, sigma_delta=threshold)
+                else:
+                    grid = refine_occupancy(base, own, onnx_model.metadata, sigma_delta=threshold)
+                settings = RenderSettings(early_stop=args.early_stop)
+                with HeadlessRenderer(onnx_model, settings) as r:
+                    r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid,
+                                                     args.early_stop)
+                    r.render(scene.poses[views[0]], 16, 16)
+                    walls, deltas, agreement = [], [], []
+                    for v in views:
+                        frame, wall = _best(lambda: r.render(scene.poses[v], scene.H, scene.W,
+                                                             scene.intrinsics), args.repeats)
+                        truth = scene.images[v]
+                        walls.append(1e3 * wall)
+                        deltas.append(score(frame.rgb, truth) - score(exact[int(v)], truth))
+                        agreement.append(score(frame.rgb, exact[int(v)]))
+                rows.append([label, f"{threshold:g}", f"{100 * grid.fraction:.1f} %",
+                             f"{np.mean(walls):.0f} (max {np.max(walls):.0f})",
+                             f"{np.min(deltas):+.3f} … {np.max(deltas):+.3f}",
+                             f"{np.min(agreement):.1f}"])
     return rows
 
 
@@ -321,7 +345,9 @@ def main() -> int:
     p.add_argument("--view", type=int, default=0, help="viewer: which (held-out) view")
     p.add_argument("--early-stop", type=float, default=1e-3)
     p.add_argument("--bake-thresholds", default="1e-4,0.03,0.05,0.1",
-                   help="bake section: σδ thresholds to compare")
+                   help="bake section: σδ thresholds to compare for the course model")
+    p.add_argument("--refine-thresholds", default="0.003,0.01,0.03",
+                   help="bake section: σδ thresholds to compare for the fast model's refined grid")
     p.add_argument("--fast-checkpoint", type=Path, default=OUT / "lego_100_300s/checkpoint.pt")
     p.add_argument("--course-checkpoint", type=Path,
                    default=ROOT / "bench/out/course_s1/checkpoint.pt")
@@ -330,6 +356,7 @@ def main() -> int:
     args = p.parse_args()
     args.budgets = [float(b) for b in args.budgets.split(",")]
     args.bake_thresholds = [float(b) for b in args.bake_thresholds.split(",")]
+    args.refine_thresholds = [float(b) for b in args.refine_thresholds.split(",")]
     sections = set(args.only.split(","))
     print(f"# bench_fast: {', '.join(sorted(sections))}\n# {machine()}")
     if "train" in sections:
@@ -345,7 +372,7 @@ def main() -> int:
                             "PSNR vs truth", "PSNR vs exact render"], rows))
     if "bake" in sections:
         rows = bake_section(args)
-        print("\n" + table(["bake σδ >", "cells occupied", "frame ms (5 views)",
+        print("\n" + table(["model", "bake σδ >", "cells occupied", "frame ms (5 views)",
                             "ΔPSNR vs truth (viewer − exact)", "min PSNR vs exact"], rows))
     if "plot" in sections:
         print(f"\nplot: {plot_section(args)}")

@@ -380,7 +380,7 @@ class AppOptions:
     block_samples: int = DEFAULT_BLOCK_SAMPLES
     early_stop: float | None = 1e-3
     bake: bool = True
-    bake_threshold: float | None = None  # None: viewer.bake.DEFAULT_SIGMA_DELTA
+    bake_threshold: float | None = None  # None: the bake's default (viewer/bake.py)
     screenshot_dir: Path = Path(".")
     max_frames: int | None = None
     azimuth: float | None = None

@@ -1,15 +1,22 @@
-"""An occupancy grid baked from a model that carries none (the course NeRF), cached on disk.
+"""Occupancy grids baked once per model and cached on disk: one for a model that carries
+none (the course NeRF), a finer one for a model whose own grid is coarse (the fast field).
 
-The fast field exports its own occupancy grid (exact: its density is zero outside it). The
-handout's MLP has no such grid, and a 100×100 frame costs 640 000 network evaluations. Baking
+The handout's MLP has no grid, and a 100×100 frame costs 640 000 network evaluations. Baking
 probes σ once per model on a G³ grid over the scene box (scene_center ± scene_radius from the
 metadata) and keeps the cells where any probe is non-negligible, dilated by one cell; the
 viewer then evaluates only samples in those cells (viewer/skipping.py).
 
-This is an approximation for such models, so it is opt-in headless and on in the window:
-what it drops is (a) density below `sigma_delta` per sample step inside empty-looking cells
-and (b) everything outside the box (floaters behind the cameras' scene sphere). bench/
-bench_fast.py measures the PSNR it costs (see BENCHMARKS.md).
+The fast field exports its own 64³ grid, which is exact (its density is zero outside it) but
+conservative: the training keeps a cell while a density EMA exceeds its threshold and then
+dilates it by one cell, so most of the samples it lets through are nearly transparent.
+Refining it (`refine_occupancy`) probes each of its occupied cells as 2³ half-size cells and
+keeps those where some probe is non-negligible, without dilation (8 probes per half-size
+cell cover it closely).
+
+Both are approximations, so they are opt-in headless and on in the window: what a bake drops
+is (a) density below `sigma_delta` per sample step inside empty-looking cells and (b) for the
+course model, everything outside the box (floaters behind the cameras' scene sphere).
+bench/bench_fast.py measures the PSNR it costs (see BENCHMARKS.md).
 
 The grid is cached next to the ONNX file as `<model>.onnx.occupancy.npz` (an int8 session,
 `nerf-view --int8`, has its own `.int8.occupancy.npz`), keyed by the model file's SHA-256 and
@@ -36,6 +43,13 @@ DEFAULT_SIGMA_DELTA = 0.05
 exceeds this (`nerf-view --bake-threshold`). Measured on the course model (BENCHMARKS.md):
 1e-4 keeps 47.7 % of the cells, 0.05 keeps 23 % and halves the frame; what it drops is thin
 fog, which raises PSNR vs the truth by 0 to +0.15 dB (35–50 dB from the exact frame)."""
+REFINE_FACTOR = 2
+"""A refined cell is 1/REFINE_FACTOR of the model's own cell per axis."""
+REFINE_SIGMA_DELTA = 0.01
+"""The refinement's default threshold. Measured on the fast lego model (BENCHMARKS.md): 0.01
+drops 38 % of the frame's samples, within 0.031 dB of the exact render's PSNR vs the truth on
+all 5 held-out views (≥ 51 dB from the exact frame); 0.05, without the dilation that keeps the
+course bake safe, already costs up to 0.35 dB."""
 
 
 def _file_digest(path: Path) -> str:
@@ -46,14 +60,34 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def probe_points(resolution: int, probes: int, center, radius: float, seed: int = 0):
-    """[G³·probes, 3] world points: `probes` jittered points in every cell (cell-major)."""
+def probe_points(resolution: int, probes: int, center, radius, seed: int = 0,
+                 cells: np.ndarray | None = None):
+    """[n_cells·probes, 3] world points: `probes` jittered points in every cell of a G³ grid
+    over center ± radius (one number or per axis), cell-major; only the listed flat cell
+    indices (x · G² + y · G + z) when `cells` is given."""
     G = resolution
     rng = np.random.default_rng(seed)
-    idx = np.stack(np.meshgrid(*[np.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 1, 3)
+    if cells is None:
+        idx = np.stack(np.meshgrid(*[np.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 1, 3)
+    else:
+        idx = np.stack(np.unravel_index(cells, (G, G, G)), -1).reshape(-1, 1, 3)
     jitter = rng.random((idx.shape[0], probes, 3), dtype=np.float32)
     x = (idx + jitter) / G * 2.0 - 1.0
-    return (x * np.float32(radius) + np.asarray(center, np.float32)).reshape(-1, 3)
+    return (x * np.asarray(radius, np.float32) + np.asarray(center, np.float32)).reshape(-1, 3)
+
+
+def _any_probe_occupied(infer, points, probes: int, metadata: dict, sigma_delta: float,
+                        batch: int) -> np.ndarray:
+    """bool [n_cells]: some probe of the cell (points: cell-major) has σ·δ > sigma_delta."""
+    delta = (float(metadata["far"]) - float(metadata["near"])) / int(metadata["n_samples"])
+    sigma = np.empty(points.shape[0], np.float32)
+    direction = np.zeros((1, 3), np.float32)
+    direction[0, 2] = 1.0  # neither model's σ depends on the view direction
+    for start in range(0, points.shape[0], batch):
+        part = points[start:start + batch]
+        _, s = infer(part, np.broadcast_to(direction, part.shape))
+        sigma[start:start + batch] = np.asarray(s).reshape(-1)
+    return (np.maximum(sigma, 0.0) * delta > sigma_delta).reshape(-1, probes).any(-1)
 
 
 def bake_occupancy(infer, metadata: dict, resolution: int = DEFAULT_RESOLUTION,
@@ -66,16 +100,9 @@ def bake_occupancy(infer, metadata: dict, resolution: int = DEFAULT_RESOLUTION,
     G = int(resolution)
     center = np.asarray(metadata["scene_center"], np.float32)
     radius = float(metadata["scene_radius"])
-    delta = (float(metadata["far"]) - float(metadata["near"])) / int(metadata["n_samples"])
     points = probe_points(G, probes, center, radius)
-    sigma = np.empty(points.shape[0], np.float32)
-    direction = np.zeros((1, 3), np.float32)
-    direction[0, 2] = 1.0  # the handout's σ does not depend on the view direction
-    for start in range(0, points.shape[0], batch):
-        part = points[start:start + batch]
-        _, s = infer(part, np.broadcast_to(direction, part.shape))
-        sigma[start:start + batch] = np.asarray(s).reshape(-1)
-    occupied = (np.maximum(sigma, 0.0) * delta > sigma_delta).reshape(G, G, G, probes).any(-1)
+    occupied = _any_probe_occupied(infer, points, probes, metadata, sigma_delta, batch)
+    occupied = occupied.reshape(G, G, G)
     # dilate by one cell (26-neighbourhood) so surfaces between probes are not clipped
     padded = np.pad(occupied, 1)
     dilated = np.zeros_like(occupied)
@@ -84,6 +111,23 @@ def bake_occupancy(infer, metadata: dict, resolution: int = DEFAULT_RESOLUTION,
             for dz in range(3):
                 dilated |= padded[dx:dx + G, dy:dy + G, dz:dz + G]
     return OccupancyGrid(dilated, center, radius)
+
+
+def refine_occupancy(infer, grid: OccupancyGrid, metadata: dict, probes: int = DEFAULT_PROBES,
+                     sigma_delta: float = REFINE_SIGMA_DELTA, factor: int = REFINE_FACTOR,
+                     batch: int = 2**18) -> OccupancyGrid:
+    """A grid `factor`× finer than the model's own `grid`, over the same box, occupied only
+    inside its occupied cells and only where some of `probes` probes has σ·δ > sigma_delta
+    (not dilated). Probes only the occupied cells (a quarter of the box for lego: ~3 s)."""
+    G = grid.grid.shape[0] * int(factor)
+    inside = grid.grid
+    for axis in range(3):  # each own cell becomes factor³ fine cells
+        inside = np.repeat(inside, factor, axis=axis)
+    cells = np.flatnonzero(inside)
+    points = probe_points(G, probes, grid.center, grid.radius, cells=cells)
+    fine = np.zeros(G**3, dtype=bool)
+    fine[cells] = _any_probe_occupied(infer, points, probes, metadata, sigma_delta, batch)
+    return OccupancyGrid(fine.reshape(G, G, G), grid.center, grid.radius)
 
 
 def cache_path(model_path: str | Path, precision: str = "fp32") -> Path:
@@ -95,12 +139,19 @@ def cache_path(model_path: str | Path, precision: str = "fp32") -> Path:
 
 
 def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
-                     probes: int = DEFAULT_PROBES, sigma_delta: float = DEFAULT_SIGMA_DELTA,
-                     log=print) -> OccupancyGrid:
+                     probes: int = DEFAULT_PROBES, sigma_delta: float | None = None,
+                     log=print, refine: OccupancyGrid | None = None) -> OccupancyGrid:
     """The baked grid of an opened OnnxModel: from its cache when the key matches, else
-    baked now (and cached when the folder is writable)."""
+    baked now (and cached when the folder is writable). With `refine` (the model's own
+    grid), the grid is `refine_occupancy` of it instead (`resolution` does not apply).
+    sigma_delta: None = DEFAULT_SIGMA_DELTA, or REFINE_SIGMA_DELTA when refining."""
+    if sigma_delta is None:
+        sigma_delta = DEFAULT_SIGMA_DELTA if refine is None else REFINE_SIGMA_DELTA
     path = Path(model.path)
-    key = f"{_file_digest(path)}:{resolution}:{probes}:{sigma_delta:g}"
+    if refine is not None:
+        resolution = refine.grid.shape[0] * REFINE_FACTOR
+    what = "refine" if refine is not None else "bake"
+    key = f"{_file_digest(path)}:{what}:{resolution}:{probes}:{sigma_delta:g}"
     cache = cache_path(path, getattr(model, "precision", "fp32"))  # int8: a file of its own
     if cache.is_file():
         try:
@@ -109,9 +160,14 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
                     return OccupancyGrid(data["grid"], data["center"], data["radius"])
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             pass  # unreadable or stale: bake again
-    log(f"baking an occupancy grid for {path.name} ({resolution}³ cells, {probes} probes "
-        "each; once per model)")
-    grid = bake_occupancy(infer, model.metadata, resolution, probes, sigma_delta)
+    if refine is None:
+        log(f"baking an occupancy grid for {path.name} ({resolution}³ cells, {probes} probes "
+            "each; once per model)")
+        grid = bake_occupancy(infer, model.metadata, resolution, probes, sigma_delta)
+    else:
+        log(f"baking an occupancy grid for {path.name}: its own {refine.grid.shape[0]}³ grid "
+            f"refined to {resolution}³ ({probes} probes per occupied cell; once per model)")
+        grid = refine_occupancy(infer, refine, model.metadata, probes, sigma_delta)
     try:
         with atomic_path(cache) as tmp:
             with open(tmp, "wb") as f:

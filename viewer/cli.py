@@ -90,16 +90,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--early-stop", type=float, default=None, metavar="T",
                    help="stop a ray once its transmittance < T (colour error < T); "
                         "default: off headless (exact), 1e-3 in the window; 0 = off")
-    from viewer.bake import DEFAULT_SIGMA_DELTA
+    from viewer.bake import DEFAULT_SIGMA_DELTA, REFINE_SIGMA_DELTA
 
     p.add_argument("--bake", action=argparse.BooleanOptionalAction, default=None,
-                   help="models without an occupancy grid (course NeRF): bake one once, cache "
-                        "it next to the model and skip empty space; default: on in the window, "
-                        "off headless (exact)")
+                   help="bake an occupancy grid once, cache it next to the model and skip "
+                        "empty space: for a model without one (course NeRF), or 2x finer "
+                        "inside the model's own (fast field); default: on in the window, off "
+                        "headless (exact)")
     p.add_argument("--bake-threshold", type=_positive(float, "--bake-threshold"), metavar="A",
                    help="baked cells count as occupied where some probe has σ·δ > A (≈ opacity "
-                        f"per sample; default {DEFAULT_SIGMA_DELTA:g}, drops faint fog; 1e-4 "
-                        "keeps nearly all)")
+                        f"per sample; default {DEFAULT_SIGMA_DELTA:g}, or {REFINE_SIGMA_DELTA:g} "
+                        "when refining a model's own grid; 1e-4 keeps nearly all)")
     p.add_argument("--int8", action="store_true",
                    help="quantise the network's matmuls to int8 when loading (opt-in: ~2x "
                         "faster for the course NeRF on CPU, image within 0.1 dB; little gain "

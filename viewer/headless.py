@@ -111,10 +111,10 @@ class RenderSettings:
     early_stop: float | None = None
     """Stop evaluating a ray once its transmittance is below this (None: exact render)."""
     bake: bool = False
-    """Models without an occupancy grid (the course NeRF): bake one and skip empty space
-    (viewer/bake.py; approximate, so off by default here)."""
+    """Bake an occupancy grid and skip empty space: for models without one (the course NeRF),
+    or refined from the model's own (viewer/bake.py; approximate, so off by default here)."""
     bake_threshold: float | None = None
-    """σδ above which a baked cell counts as occupied (None: viewer.bake.DEFAULT_SIGMA_DELTA)."""
+    """σδ above which a baked cell counts as occupied (None: the bake's default)."""
 
 
 class HeadlessRenderer:

@@ -110,21 +110,21 @@ def scene_infer(model, chunk: int = DEFAULT_CHUNK, depths=None,
                 early_stop: float | None = None, bake: bool = False, log=print,
                 bake_threshold: float | None = None) -> Infer:
     """The `infer` for a scene model: `onnx_infer`, wrapped by empty-space skipping when the
-    model carries an occupancy grid (or, with `bake`, when one is baked for it: see
-    viewer/bake.py; bake_threshold: its σδ threshold, default DEFAULT_SIGMA_DELTA) and by
-    early ray termination when `early_stop` is set
+    model carries an occupancy grid or `bake` makes one (viewer/bake.py: baked for a model
+    without one, refined from the model's own otherwise; bake_threshold: its σδ threshold,
+    None = the bake's default) and by early ray termination when `early_stop` is set
     (viewer/skipping.py). depths: [N] the pipeline's sample depths (needed by the wrapper)."""
     from export.runtime import OccupancyGrid
     from viewer.skipping import SkippingInfer
 
     base = onnx_infer(model, chunk)
     occupancy = OccupancyGrid.from_metadata(model.metadata, str(getattr(model, "path", "model")))
-    if occupancy is None and bake:
-        from viewer.bake import DEFAULT_SIGMA_DELTA, cached_occupancy
+    if bake:
+        from viewer.bake import cached_occupancy
 
-        threshold = DEFAULT_SIGMA_DELTA if bake_threshold is None else bake_threshold
         try:
-            occupancy = cached_occupancy(model, base, sigma_delta=threshold, log=log)
+            occupancy = cached_occupancy(model, base, sigma_delta=bake_threshold, log=log,
+                                         refine=occupancy)
         except Exception as error:  # onnxruntime's errors share no narrower base class
             # a model that fails to run fails its frames too, and those errors are shown
             # where the user looks (window title, one-line CLI error)

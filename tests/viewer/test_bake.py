@@ -1,9 +1,10 @@
-"""Baked occupancy grids for models without one (viewer/bake.py): what they keep, the cache."""
+"""Baked occupancy grids (viewer/bake.py): for models without one and refined from a model's
+own; what they keep, the cache."""
 
 import numpy as np
 import pytest
 
-from viewer.bake import bake_occupancy, cache_path, cached_occupancy
+from viewer.bake import bake_occupancy, cache_path, cached_occupancy, refine_occupancy
 from viewer.skipping import SkippingInfer
 
 CENTER = np.array([0.1, -0.2, 0.05], np.float32)
@@ -122,3 +123,47 @@ def test_a_broken_cache_is_rebaked(tmp_path, garbage):
     ball = Ball()
     grid = cached_occupancy(StubModel(model_file), ball, resolution=8, probes=1, log=lambda m: None)
     assert ball.calls > 0 and grid.grid.shape == (8, 8, 8)
+
+
+def _coarse_grid_with_a_cleared_half():
+    """An own grid (8³ over a box with its own half side per axis): the ball's cells,
+    dilated, with the upper half of z cleared (refining must not bring any of that back)."""
+    from export.runtime import OccupancyGrid
+
+    grid = bake_occupancy(Ball(), METADATA, resolution=8, probes=4).grid.copy()
+    grid[:, :, 4:] = False
+    return OccupancyGrid(grid, CENTER, np.array([0.6, 0.5, 0.45], np.float32))
+
+
+def test_refined_grid_stays_inside_the_own_grid_and_keeps_the_ball():
+    own = _coarse_grid_with_a_cleared_half()
+    fine = refine_occupancy(Ball(), own, METADATA, probes=4)
+    assert fine.grid.shape == (16, 16, 16)
+    np.testing.assert_array_equal(fine.center, own.center)
+    np.testing.assert_array_equal(fine.radius, own.radius)
+    points = (CENTER + np.random.default_rng(0).uniform(-0.7, 0.7, (200000, 3))).astype(np.float32)
+    assert not (fine.occupied(points) & ~own.occupied(points)).any()  # nested, also at faces
+    in_ball = np.linalg.norm(points - CENTER, axis=-1) < BALL - 0.12  # a fine cell diagonal in
+    kept = in_ball & own.occupied(points)
+    assert kept.sum() > 500 and fine.occupied(points[kept]).all()
+    assert fine.fraction < 0.7 * own.fraction  # most of the dilated shell is dropped
+
+
+def test_refined_and_plain_bakes_are_cached_apart(tmp_path):
+    model_file = tmp_path / "model.onnx"
+    model_file.write_bytes(b"model")
+    ball, messages = Ball(), []
+    own = _coarse_grid_with_a_cleared_half()
+    # the same resolution, probes and threshold: only what was baked tells them apart
+    plain = cached_occupancy(StubModel(model_file), ball, resolution=16, probes=2,
+                             sigma_delta=0.01, log=messages.append)
+    calls = ball.calls
+    fine = cached_occupancy(StubModel(model_file), ball, probes=2, log=messages.append,
+                            refine=own)
+    assert ball.calls > calls and plain.fraction > fine.fraction
+    assert fine.grid.shape == (16, 16, 16) and "refined to 16³" in messages[-2]
+    calls = ball.calls
+    again = cached_occupancy(StubModel(model_file), ball, probes=2, log=messages.append,
+                             refine=own)
+    assert ball.calls == calls  # from the cache
+    np.testing.assert_array_equal(again.grid, fine.grid)

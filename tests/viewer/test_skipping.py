@@ -76,6 +76,28 @@ def test_skipping_render_matches_torch_reference(fast_model, gl_ctx):
     assert evaluated < 0.6 * SIZE * SIZE * rc["n_samples"]  # it really skipped
 
 
+def test_refined_grid_renders_close_to_the_exact_frame(fast_model, gl_ctx, tmp_path):
+    """`bake` on a model with its own grid refines it (2× finer, inside it): the frame stays
+    close to the exact one and evaluates no more samples."""
+    import shutil
+
+    _, scene, _, path = fast_model
+    copy = tmp_path / "fast.onnx"  # the refined grid is cached next to the model
+    shutil.copy(path, copy)
+    model = open_model(copy)
+    frames, evaluated = {}, {}
+    for bake in (False, True):
+        with HeadlessRenderer(model, RenderSettings(bake=bake), ctx=gl_ctx) as renderer:
+            frames[bake] = renderer.render(scene.poses[0], SIZE, SIZE, scene.intrinsics)
+            evaluated[bake] = renderer.pipeline.infer.evaluated
+            resolution = renderer.pipeline.infer.occupancy.grid.shape[0]
+    assert resolution == 2 * OccupancyGrid.from_metadata(model.metadata).grid.shape[0]
+    assert copy.with_name("fast.onnx.occupancy.npz").is_file()
+    assert evaluated[True] <= evaluated[False]
+    np.testing.assert_allclose(frames[True].rgb, frames[False].rgb, atol=0.05, rtol=0)
+    np.testing.assert_allclose(frames[True].opacity, frames[False].opacity, atol=0.05, rtol=0)
+
+
 @pytest.mark.parametrize("threshold", [1e-2, 1e-3])
 def test_early_termination_changes_colour_by_less_than_threshold(fast_model, threshold):
     _, scene, rc, path = fast_model
