@@ -47,9 +47,9 @@ REFINE_FACTOR = 2
 """A refined cell is 1/REFINE_FACTOR of the model's own cell per axis."""
 REFINE_SIGMA_DELTA = 0.01
 """The refinement's default threshold. Measured on the fast lego model (BENCHMARKS.md): 0.01
-drops 38 % of the frame's samples, within 0.031 dB of the exact render's PSNR vs the truth on
-all 5 held-out views (≥ 51 dB from the exact frame); 0.05, without the dilation that keeps the
-course bake safe, already costs up to 0.35 dB."""
+drops 38 % of the frame's samples and stays within 0.031 dB (int8: 0.053 dB) of the exact
+render's PSNR vs the truth on all 5 held-out views (≥ 47 dB from the exact frame); 0.05,
+without the dilation that keeps the course bake safe, already costs up to 0.35 dB."""
 
 
 def _file_digest(path: Path) -> str:
@@ -118,7 +118,7 @@ def refine_occupancy(infer, grid: OccupancyGrid, metadata: dict, probes: int = D
                      batch: int = 2**18) -> OccupancyGrid:
     """A grid `factor`× finer than the model's own `grid`, over the same box, occupied only
     inside its occupied cells and only where some of `probes` probes has σ·δ > sigma_delta
-    (not dilated). Probes only the occupied cells (a quarter of the box for lego: ~3 s)."""
+    (not dilated). Probes only the occupied cells (a quarter of the box for lego: ~5 s)."""
     G = grid.grid.shape[0] * int(factor)
     inside = grid.grid
     for axis in range(3):  # each own cell becomes factor³ fine cells
@@ -145,13 +145,18 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
     baked now (and cached when the folder is writable). With `refine` (the model's own
     grid), the grid is `refine_occupancy` of it instead (`resolution` does not apply).
     sigma_delta: None = DEFAULT_SIGMA_DELTA, or REFINE_SIGMA_DELTA when refining."""
-    if sigma_delta is None:
-        sigma_delta = DEFAULT_SIGMA_DELTA if refine is None else REFINE_SIGMA_DELTA
     path = Path(model.path)
-    if refine is not None:
+    if refine is None:
+        sigma_delta = DEFAULT_SIGMA_DELTA if sigma_delta is None else sigma_delta
+        what = f"bake:{resolution}"
+        message = f"({resolution}³ cells, {probes} probes each; once per model)"
+    else:
+        sigma_delta = REFINE_SIGMA_DELTA if sigma_delta is None else sigma_delta
         resolution = refine.grid.shape[0] * REFINE_FACTOR
-    what = "refine" if refine is not None else "bake"
-    key = f"{_file_digest(path)}:{what}:{resolution}:{probes}:{sigma_delta:g}"
+        what = f"refine:{resolution}"
+        message = (f"(its own {refine.grid.shape[0]}³ grid refined to {resolution}³, {probes} "
+                   "probes per occupied cell; once per model)")
+    key = f"{_file_digest(path)}:{what}:{probes}:{sigma_delta:g}"
     cache = cache_path(path, getattr(model, "precision", "fp32"))  # int8: a file of its own
     if cache.is_file():
         try:
@@ -160,13 +165,10 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
                     return OccupancyGrid(data["grid"], data["center"], data["radius"])
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             pass  # unreadable or stale: bake again
+    log(f"baking an occupancy grid for {path.name} {message}")
     if refine is None:
-        log(f"baking an occupancy grid for {path.name} ({resolution}³ cells, {probes} probes "
-            "each; once per model)")
         grid = bake_occupancy(infer, model.metadata, resolution, probes, sigma_delta)
     else:
-        log(f"baking an occupancy grid for {path.name}: its own {refine.grid.shape[0]}³ grid "
-            f"refined to {resolution}³ ({probes} probes per occupied cell; once per model)")
         grid = refine_occupancy(infer, refine, model.metadata, probes, sigma_delta)
     try:
         with atomic_path(cache) as tmp:

@@ -103,8 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "when refining a model's own grid; 1e-4 keeps nearly all)")
     p.add_argument("--int8", action="store_true",
                    help="quantise the network's matmuls to int8 when loading (opt-in: ~2x "
-                        "faster for the course NeRF on CPU, image within 0.1 dB; little gain "
-                        "for the fast field, whose grid lookups dominate)")
+                        "faster for the course NeRF on CPU, ~10%% for the fast field, whose grid "
+                        "lookups dominate; image within 0.1 dB)")
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime provider: cpu (default), cuda, ...")
     p.add_argument("--threads", type=_positive(int, "--threads"),
