@@ -179,10 +179,16 @@ class FastField(nn.Module):
         sigma = torch.cat([self.density(p) for p in points.split(chunk)])
         self.occupancy_density.copy_(torch.maximum(self.occupancy_density * decay,
                                                    sigma.reshape(G, G, G)))
+        hull = getattr(self, "hull", None)
+        # never above the mean density (instant-ngp): a field still faint everywhere (early,
+        # or after a bad step) keeps its densest cells. An empty grid would send no sample to
+        # the network, and nothing could ever become occupied again.
+        candidates = self.occupancy_density if hull is None else self.occupancy_density[hull]
+        if candidates.numel():
+            threshold = min(threshold, float(candidates.mean()))
         occupied = self.occupancy_density > threshold
         # dilate by one cell so surfaces between cell centres are not clipped
         occupied = F.max_pool3d(occupied[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
-        hull = getattr(self, "hull", None)
         self.occupancy.copy_(occupied if hull is None else occupied & hull)
         return float(self.occupancy.float().mean())
 

@@ -188,3 +188,20 @@ def test_total_variation_weight_smooths_cells_no_ray_constrains():
     plain = train_scene(scene, preset, progress=False).model
     smooth = train_scene(scene, preset.replace(tv_weight=1.0), progress=False).model
     assert _exact_total_variation(smooth) < 0.5 * _exact_total_variation(plain)
+
+
+def test_occupancy_update_never_empties_a_faint_field():
+    """A field whose density is below the threshold everywhere (early training, or after a
+    bad step) keeps its densest cells: an empty grid would stop all training for good. A
+    field dense enough is thresholded as asked."""
+    field = FastField(FastConfig(resolutions=(8,), occupancy_resolution=16))
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        field.grids[0].normal_(0.0, 1.0, generator=g)
+        field.density_net[-1].bias[0] = -5.0  # σ ≈ e^-6 · e^(±few): far below 1.0 everywhere
+    fraction = field.update_occupancy(threshold=1.0, generator=g)
+    assert 0.05 < fraction < 1.0, fraction  # (dilated by a cell: most of this small grid)
+    assert field.occupancy_density.max() < 1.0  # it was the mean, not the threshold, that cut
+    with torch.no_grad():
+        field.density_net[-1].bias[0] = 8.0  # now dense everywhere: σ ≫ 1
+    assert field.update_occupancy(threshold=1.0, generator=g) == 1.0
