@@ -163,6 +163,8 @@ def _add_scene_parser(sub) -> None:
     p.add_argument("--background-opacity", type=float, metavar="W",
                    help="fast preset: L1 weight on the opacity of background pixels' rays "
                         "(0 = off)")
+    p.add_argument("--pixel-jitter", action=argparse.BooleanOptionalAction, default=None,
+                   help="fast preset: train on rays through random points of their pixels")
     p.add_argument("--tv-weight", type=float, metavar="W",
                    help="fast preset: weight of the total-variation penalty on its feature "
                         "grids (0 = off)")
@@ -203,6 +205,7 @@ def _run_scene(args) -> int:
             raise UserError(f"{option} must be >= 0, got {value}")
     preset = preset.replace(
         background_opacity=args.background_opacity, tv_weight=args.tv_weight,
+        pixel_jitter=args.pixel_jitter,
         iterations=args.iterations, lr=args.lr, n_samples=args.samples, near=args.near,
         far=args.far, rays_per_batch=args.rays_per_batch, eval_every=args.eval_every,
         precision=args.precision, chunk=args.chunk, seed=args.seed, perturb=args.perturb,

@@ -22,7 +22,7 @@ from train.fast import (FastConfig, FastField, carve_occupancy, fit_box_to_hull,
 from train.models import NerfMLP
 from train.perf import tune_allocator
 from train.presets import ScenePreset
-from train.rays import get_rays
+from train.rays import get_rays, jitter_in_pixel
 from train.rendering import RenderResult, one_forward_pass, volumetric_rendering
 from train.sampling import stratified_sampling
 
@@ -231,7 +231,11 @@ def train_scene(
         elif kind == "fast":
             index = ray_pool[torch.randint(0, ray_pool.shape[0], (preset.rays_per_batch,),
                                            generator=generator)].to(device)
-            result = render_rays(model, all_origins[index], all_dirs[index], near, far,
+            directions = all_dirs[index]
+            if preset.pixel_jitter:
+                directions = jitter_in_pixel(directions, poses[index // (scene.H * scene.W)],
+                                             K, generator)
+            result = render_rays(model, all_origins[index], directions, near, far,
                                  preset.n_samples, perturb=preset.perturb, generator=generator,
                                  autocast=autocast(preset.precision, device),
                                  intermediates=False, prune_below=preset.prune_below)

@@ -48,6 +48,10 @@ class ScenePreset:
     background_opacity: float = 0.0
     """Fast field: weight of an L1 penalty on the opacity of rays whose pixel is exactly the
     uniform background (no floaters that only the training views' background hides)."""
+    pixel_jitter: bool = False
+    """Fast field: send each training ray through a random point of its pixel instead of
+    the pixel's centre (instant-ngp): a downsampled image's pixel is the average over its
+    footprint, which centre rays alone can only fit view by view."""
     tv_weight: float = 0.0
     """Fast field: weight of a total-variation penalty on the feature grids (smooths cells
     the training rays leave unconstrained, which novel views would see as noise)."""

@@ -32,6 +32,19 @@ def get_rays(
     return ray_origins, ray_directions
 
 
+def jitter_in_pixel(directions: torch.Tensor, c2w: torch.Tensor, intrinsics: torch.Tensor,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+    """Directions through a uniformly random point of their pixel, (u, v) + [−½, ½)².
+
+    directions: [n, 3] from `get_rays` (through integer pixel coordinates); c2w: [n, 4, 4]
+    each ray's camera; intrinsics: [3, 3]. Directions are linear in (u, v): one pixel step
+    along u is R[:, 0] / fx, along v R[:, 1] / fy.
+    """
+    offset = torch.rand(directions.shape[0], 2, 1, generator=generator).to(directions) - 0.5
+    steps = torch.stack((c2w[:, :3, 0] / intrinsics[0, 0], c2w[:, :3, 1] / intrinsics[1, 1]), 1)
+    return directions + (offset * steps).sum(1)
+
+
 def plot_all_poses(poses, intrinsics, H: int, W: int):
     """A matplotlib 3D figure: one arrow per camera from its centre along the ray through (cx, cy).
 

@@ -113,15 +113,18 @@ def test_cli_bad_input(tmp_path, args, message):
 
 def test_cli_fast_preset_takes_width_and_regulariser_weights(tmp_path):
     """--width sets the fast field's MLP width (its config has no `width`), and the
-    background-opacity and TV weights reach the stored train config."""
+    background-opacity and TV weights and pixel jitter reach the stored train config (the
+    two steps train with all of them)."""
     data = tmp_path / "scene.npz"
     assert _cli("make-scene", data, "--size", 16, "--views", 8).returncode == 0
     out = tmp_path / "fast"
     proc = _cli("scene", data, "--preset", "fast", "--iterations", 2, "--eval-every", 2,
                 "--rays-per-batch", 64, "--samples", 16, "--width", 16,
-                "--background-opacity", "0.5", "--tv-weight", "0.25", "--out", out, "--quiet")
+                "--background-opacity", "0.5", "--tv-weight", "0.25", "--pixel-jitter",
+                "--out", out, "--quiet")
     assert proc.returncode == 0, proc.stderr
     payload = load_checkpoint(out / "checkpoint.pt")
     assert payload["model_config"]["hidden"] == 16
     assert payload["render_config"]["train_config"]["background_opacity"] == 0.5
     assert payload["render_config"]["train_config"]["tv_weight"] == 0.25
+    assert payload["render_config"]["train_config"]["pixel_jitter"] is True

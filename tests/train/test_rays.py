@@ -2,7 +2,7 @@ import matplotlib.figure
 import numpy as np
 import torch
 
-from train.rays import get_rays, plot_all_poses
+from train.rays import get_rays, jitter_in_pixel, plot_all_poses
 
 K = torch.tensor([[100.0, 0.0, 20.0], [0.0, 80.0, 15.0], [0.0, 0.0, 1.0]])
 
@@ -41,3 +41,27 @@ def test_plot_all_poses_one_arrow_per_camera():
     ax = fig.axes[0]
     quiver = [c for c in ax.collections if type(c).__name__ == "Line3DCollection"]
     assert len(quiver) == 1 and len(quiver[0].get_segments()) == 3 * 3  # shaft + two head strokes per arrow
+
+
+def test_jittered_rays_stay_inside_their_pixel():
+    """Projected back through the camera, a jittered ray lands within half a pixel of its
+    pixel's coordinates along u and v (atol 1e-4 px), spread over the whole pixel."""
+    K = torch.tensor([[40.0, 0.0, 15.5], [0.0, 42.0, 11.0], [0.0, 0.0, 1.0]])
+    angle = torch.tensor(0.7)
+    c2w = torch.eye(4)
+    c2w[:3, :3] = torch.tensor([[torch.cos(angle), 0.0, torch.sin(angle)], [0.0, 1.0, 0.0],
+                                [-torch.sin(angle), 0.0, torch.cos(angle)]])
+    c2w[:3, 3] = torch.tensor([0.3, -1.0, 2.0])
+    _, directions = get_rays(24, 32, K, c2w)
+    directions = directions.reshape(-1, 3)
+    g = torch.Generator().manual_seed(0)
+    jittered = jitter_in_pixel(directions, c2w.expand(directions.shape[0], 4, 4), K, g)
+    camera = jittered @ c2w[:3, :3]  # Rᵀ d, row-wise
+    u = K[0, 0] * camera[:, 0] / camera[:, 2] + K[0, 2]
+    v = K[1, 1] * camera[:, 1] / camera[:, 2] + K[1, 2]
+    rows, cols = torch.meshgrid(torch.arange(24.0), torch.arange(32.0), indexing="ij")
+    du, dv = u - cols.reshape(-1), v - rows.reshape(-1)
+    for offset in (du, dv):
+        assert offset.abs().max() <= 0.5 + 1e-4
+        assert offset.min() < -0.45 and offset.max() > 0.45  # the whole pixel, not its centre
+        np.testing.assert_allclose(float(offset.std()), (1 / 12) ** 0.5, rtol=0.05)
