@@ -246,23 +246,9 @@ def bake_section(args) -> list[list]:
     """Each model's baked grid at several σδ thresholds (the course model: baked; the fast
     field: its own grid refined), int8 + early stop (the fastest viewer), on every held-out
     view: frame time and PSNR against the truth and the exact render."""
-    from export.onnx_export import export_checkpoint
-    from export.runtime import OccupancyGrid, open_model
-    from train.checkpoint import build_model, load_checkpoint
     from train.data import load_scene
-    from train.fit_scene import render_view
-    from train.metrics import psnr
-    from viewer.bake import bake_occupancy, refine_occupancy
-    from viewer.headless import HeadlessRenderer, RenderSettings
-    from viewer.pipeline import onnx_infer
-    from viewer.skipping import SkippingInfer
 
     scene = load_scene(DATA / "lego_100.npz")
-    _, views = split_views(scene.n_views)
-
-    def score(a, b):
-        return psnr(float(np.mean((a - b) ** 2)))
-
     rows = []
     for label, checkpoint, thresholds in (("fast", args.fast_checkpoint, args.refine_thresholds),
                                           ("course", args.course_checkpoint,
@@ -270,40 +256,58 @@ def bake_section(args) -> list[list]:
         if not checkpoint.is_file():
             print(f"skipping the {label} bake rows: no checkpoint at {checkpoint}")
             continue
-        payload = load_checkpoint(checkpoint)
-        model = build_model(payload, checkpoint).eval()
-        config = payload["render_config"]
-        exact = {int(v): render_view(model, scene.poses[v], scene.intrinsics, scene.H, scene.W,
-                                     config["near"], config["far"],
-                                     config["n_samples"]).rgb.numpy()
-                 for v in views}
-        with tempfile.TemporaryDirectory() as folder:
-            onnx_model = open_model(export_checkpoint(checkpoint, Path(folder) / f"{label}.onnx"),
-                                    precision="int8")
-            base = onnx_infer(onnx_model)
-            own = OccupancyGrid.from_metadata(onnx_model.metadata)
-            for threshold in thresholds:
-                if own is None:
-                    grid = bake_occupancy(base, onnx_model.metadata, sigma_delta=threshold)
-                else:
-                    grid = refine_occupancy(base, own, onnx_model.metadata, sigma_delta=threshold)
-                settings = RenderSettings(early_stop=args.early_stop)
-                with HeadlessRenderer(onnx_model, settings) as r:
-                    r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid,
-                                                     args.early_stop)
-                    r.render(scene.poses[views[0]], 16, 16)
-                    walls, deltas, agreement = [], [], []
-                    for v in views:
-                        frame, wall = _best(lambda: r.render(scene.poses[v], scene.H, scene.W,
-                                                             scene.intrinsics), args.repeats)
-                        truth = scene.images[v]
-                        walls.append(1e3 * wall)
-                        deltas.append(score(frame.rgb, truth) - score(exact[int(v)], truth))
-                        agreement.append(score(frame.rgb, exact[int(v)]))
-                rows.append([label, f"{threshold:g}", f"{100 * grid.fraction:.1f} %",
-                             f"{np.mean(walls):.0f} (max {np.max(walls):.0f})",
-                             f"{np.min(deltas):+.3f} … {np.max(deltas):+.3f}",
-                             f"{np.min(agreement):.1f}"])
+        rows += _bake_rows(label, checkpoint, thresholds, scene, args)
+    return rows
+
+
+def _bake_rows(label, checkpoint: Path, thresholds, scene, args) -> list[list]:
+    from export.onnx_export import export_checkpoint
+    from export.runtime import OccupancyGrid, open_model
+    from train.checkpoint import build_model, load_checkpoint
+    from train.fit_scene import render_view
+    from train.metrics import psnr
+    from viewer.bake import bake_occupancy, refine_occupancy
+    from viewer.headless import HeadlessRenderer, RenderSettings
+    from viewer.pipeline import onnx_infer
+    from viewer.skipping import SkippingInfer
+
+    _, views = split_views(scene.n_views)
+    payload = load_checkpoint(checkpoint)
+    model = build_model(payload, checkpoint).eval()
+    config = payload["render_config"]
+    exact = {int(v): render_view(model, scene.poses[v], scene.intrinsics, scene.H, scene.W,
+                                 config["near"], config["far"], config["n_samples"]).rgb.numpy()
+             for v in views}
+
+    def score(a, b):
+        return psnr(float(np.mean((a - b) ** 2)))
+
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        onnx_model = open_model(export_checkpoint(checkpoint, Path(folder) / f"{label}.onnx"),
+                                precision="int8")
+        base = onnx_infer(onnx_model)
+        own = OccupancyGrid.from_metadata(onnx_model.metadata)
+        for threshold in thresholds:
+            if own is None:
+                grid = bake_occupancy(base, onnx_model.metadata, sigma_delta=threshold)
+            else:
+                grid = refine_occupancy(base, own, onnx_model.metadata, sigma_delta=threshold)
+            with HeadlessRenderer(onnx_model, RenderSettings(early_stop=args.early_stop)) as r:
+                r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid, args.early_stop)
+                r.render(scene.poses[views[0]], 16, 16)
+                walls, deltas, agreement = [], [], []
+                for v in views:
+                    frame, wall = _best(lambda: r.render(scene.poses[v], scene.H, scene.W,
+                                                         scene.intrinsics), args.repeats)
+                    truth = scene.images[v]
+                    walls.append(1e3 * wall)
+                    deltas.append(score(frame.rgb, truth) - score(exact[int(v)], truth))
+                    agreement.append(score(frame.rgb, exact[int(v)]))
+            rows.append([label, f"{threshold:g}", f"{100 * grid.fraction:.1f} %",
+                         f"{np.mean(walls):.0f} (max {np.max(walls):.0f})",
+                         f"{np.min(deltas):+.3f} … {np.max(deltas):+.3f}",
+                         f"{np.min(agreement):.1f}"])
     return rows
 
 
