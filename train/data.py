@@ -7,6 +7,13 @@ in [0, 1], camera-to-world poses [N, 4, 4] in OpenCV axes (x right, y down, z fo
 K [3, 3] with pixel (u, v) = (column, row) at integer coordinates. Everything a loader reads is
 validated; a bad input raises `export.files.UserError` with one line naming the file.
 
+Pixel centres: the files (course and tiny_nerf npz, Blender) come from Blender, whose principal
+point is given in image-plane coordinates, where pixel u covers [u, u + 1) and cx = W/2 is the
+image's centre; in the project's convention the centre of pixel u is u itself. Loaders therefore
+subtract ½ from cx and cy (`from_file_intrinsics`) and `save_course_npz` adds it back. Rays
+through the file's cx would pass half a pixel off every pixel's centre: a different shift in
+world space for every camera, which cost ~2.4 dB on held-out lego views (BENCHMARKS.md).
+
 Sources, chosen by what `load_scene`'s argument is:
     course npz    keys images, poses, intrinsics (+ optional near, far; defaults 0.667 / 2)
     tiny_nerf npz keys images, poses (OpenGL axes), focal; near 2, far 6; cx = W/2, cy = H/2
@@ -40,6 +47,9 @@ DEFAULT_HOLDOUT_COUNT = 5
 ROTATION_TOL = 1e-3
 """|RᵀR − I| and |det R − 1| allowed in a pose (float32 files round-trip to ~1e-7)."""
 
+PIXEL_CENTER = 0.5
+"""Where a pixel's centre lies in a file's image-plane coordinates (pixel u covers [u, u + 1))."""
+
 BACKGROUNDS = {"black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0)}
 # OpenGL camera (x right, y up, z backward) -> OpenCV (x right, y down, z forward): negate y, z.
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -54,7 +64,8 @@ class Scene:
     poses: np.ndarray
     """[N, 4, 4] float32 camera-to-world, OpenCV axes (x right, y down, z forward)."""
     intrinsics: np.ndarray
-    """[3, 3] float32 K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]."""
+    """[3, 3] float32 K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixel centres at integers
+    (a file's cx − ½: see the module docstring)."""
     near: float
     """Depth of the first sample along every ray (t along the un-normalised direction)."""
     far: float
@@ -158,6 +169,7 @@ def load_npz(
 
     Course: poses already OpenCV. tiny_nerf: poses OpenGL (converted here), near 2, far 6,
     K from focal with cx = W/2, cy = H/2. images float in [0, 1] or uint8, RGB or RGBA.
+    Either K moves to pixel centres at integers (cx − ½, cy − ½; module docstring).
     """
     path = Path(path)
     arrays = _read_npz(path)
@@ -174,7 +186,7 @@ def load_npz(
     n_views, H, W = images.shape[:3]
     if kind == "course":
         poses = _check_poses(path, arrays["poses"], n_views)
-        intrinsics = _check_intrinsics(path, arrays["intrinsics"])
+        intrinsics = from_file_intrinsics(_check_intrinsics(path, arrays["intrinsics"]))
         near = _scalar(path, arrays, "near", COURSE_NEAR)
         far = _scalar(path, arrays, "far", COURSE_FAR)
     else:
@@ -183,7 +195,7 @@ def load_npz(
         if focal.size != 1 or not np.isfinite(focal[0]) or focal[0] <= 0:
             raise UserError(f"{path}: 'focal' must be one positive number, got shape "
                             f"{np.shape(arrays['focal'])}")
-        intrinsics = _intrinsics(float(focal[0]), W / 2, H / 2)
+        intrinsics = from_file_intrinsics(_intrinsics(float(focal[0]), W / 2, H / 2))
         near, far = TINY_NERF_NEAR, TINY_NERF_FAR
     if not near < far:
         raise UserError(f"{path}: near {near} must be less than far {far}")
@@ -205,7 +217,7 @@ def load_blender(
     path: the folder, or its transforms_*.json. Frames keep the JSON's order (lego_100.npz does:
     r_0 … r_6, r_8, …, not the file names sorted). Each RGBA PNG is composited over `background`
     at full resolution, then box-downscaled to `size`. focal = 0.5·W / tan(0.5·camera_angle_x)
-    at the loaded W, cx = W/2, cy = H/2. Translations and near/far are multiplied by `scale`
+    at the loaded W, cx = W/2, cy = H/2, then − ½ (pixel centres at integers). Translations and near/far are multiplied by `scale`
     (at the default 1/3, near/far are exactly the course's 0.667 / 2).
     """
     path = Path(path)
@@ -244,7 +256,8 @@ def load_blender(
         image = _read_png(png)  # [H, W, 3|4] at full resolution
         if first_png is None:
             first_png, (H, W) = png, image.shape[:2]
-            intrinsics = _intrinsics(0.5 * W / math.tan(0.5 * angle), W / 2, H / 2)
+            intrinsics = from_file_intrinsics(
+                _intrinsics(0.5 * W / math.tan(0.5 * angle), W / 2, H / 2))
         elif image.shape[:2] != (H, W):
             raise UserError(f"{png}: size {image.shape[1]}x{image.shape[0]} differs from "
                             f"{first_png.name}'s {W}x{H}")
@@ -270,12 +283,13 @@ def load_blender(
 
 def save_course_npz(scene: Scene, path: str | os.PathLike) -> None:
     """Write the course format atomically: images float32 [N, H, W, 3], poses [N, 4, 4],
-    intrinsics [3, 3], near and far as 0-d float32 arrays. `load_scene` reads it back."""
+    intrinsics [3, 3] (in the file convention, cx + ½), near and far as 0-d float32 arrays.
+    `load_scene` reads it back."""
     with atomic_path(path) as tmp:
         np.savez(tmp,
                  images=np.asarray(scene.images, dtype=np.float32),
                  poses=np.asarray(scene.poses, dtype=np.float32),
-                 intrinsics=np.asarray(scene.intrinsics, dtype=np.float32),
+                 intrinsics=to_file_intrinsics(scene.intrinsics).astype(np.float32),
                  near=np.float32(scene.near), far=np.float32(scene.far))
 
 
@@ -316,8 +330,9 @@ def resize_images(
     """Box-filter images [N, H, W, C] to width `size` (height keeps the aspect ratio).
 
     An integral factor W / size (and H / H') averages factor×factor blocks exactly; otherwise
-    Pillow's BOX filter per channel. Returns (images [N, H', W', C] float32, K [3, 3] with its
-    first row scaled by W'/W and its second by H'/H, as the course scales cx = W/2).
+    Pillow's BOX filter per channel. Returns (images [N, H', W', C] float32, K [3, 3] for the
+    resized images: fx scaled by s = W'/W and cx' = (cx + ½)·s − ½ (fy, cy likewise with H'/H),
+    which sends the image plane onto itself, pixel centres at integers in both.
     """
     N, H, W, C = images.shape
     new_W, new_H = int(size), max(1, round(H * size / W))
@@ -331,10 +346,25 @@ def resize_images(
             for c in range(C):
                 channel = Image.fromarray(np.ascontiguousarray(images[n, :, :, c]), mode="F")
                 resized[n, :, :, c] = np.asarray(channel.resize((new_W, new_H), Image.BOX))
-    K = np.asarray(intrinsics, dtype=np.float64).copy()
+    K = to_file_intrinsics(intrinsics)
     K[0] *= new_W / W
     K[1] *= new_H / H
-    return np.clip(resized, 0.0, 1.0).astype(np.float32), K
+    return np.clip(resized, 0.0, 1.0).astype(np.float32), from_file_intrinsics(K)
+
+
+def from_file_intrinsics(K) -> np.ndarray:
+    """A file's K (image-plane coordinates: pixel u covers [u, u + 1)) -> the project's (pixel
+    centres at integers): cx, cy − ½. Returns a float64 copy."""
+    K = np.array(K, dtype=np.float64)
+    K[:2, 2] -= PIXEL_CENTER
+    return K
+
+
+def to_file_intrinsics(K) -> np.ndarray:
+    """The inverse of `from_file_intrinsics`: cx, cy + ½. Returns a float64 copy."""
+    K = np.array(K, dtype=np.float64)
+    K[:2, 2] += PIXEL_CENTER
+    return K
 
 
 # ---------------------------------------------------------------------------------------------

@@ -101,9 +101,12 @@ def procedural_poses(views: int = 100, seed: int = 0, radius: float = COURSE_RAD
 
 
 def procedural_intrinsics(size: int = 100) -> np.ndarray:
-    """[3, 3] float64: fx = fy = 138.889 · size/100, cx = cy = size/2 (the course's camera)."""
+    """[3, 3] float64: fx = fy = 138.889 · size/100, cx = cy = size/2 − ½ (the course's camera
+    as `train.data` loads it: the principal point in the image's centre, pixel centres at
+    integers)."""
     focal = FOCAL_AT_100 * size / 100.0
-    return np.array([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
+    c = size / 2 - 0.5
+    return np.array([[focal, 0.0, c], [0.0, focal, c], [0.0, 0.0, 1.0]])
 
 
 def make_procedural_scene(

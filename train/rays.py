@@ -12,7 +12,9 @@ def get_rays(
     """Rays through every pixel of an H×W image.
 
     intrinsics: [3, 3] K (fx, fy, cx, cy). c2w: [4, 4] (or [3, 4]) camera-to-world, OpenCV axes
-    (x right, y down, z forward). Pixel (u, v) = (column, row) at integer coordinates.
+    (x right, y down, z forward). Pixel (u, v) = (column, row) at integer coordinates: the ray
+    goes through the pixel's centre when K has pixel centres at integers, as `train.data`'s
+    loaders make it (a Blender-made file's cx = W/2 becomes W/2 − ½).
     Returns ray_origins [H, W, 3] (all equal to the camera centre) and ray_directions [H, W, 3]
     = R · ((u − cx)/fx, (v − cy)/fy, 1), not normalised.
     """

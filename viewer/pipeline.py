@@ -149,8 +149,10 @@ def view_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.n
         return scale_intrinsics(K, from_hw, to_hw)
     scale = h / H
     K = np.array(K, dtype=np.float64)
+    K[:2, 2] += 0.5  # image-plane coordinates (pixel u covers [u, u + 1)), as scale_intrinsics
     K[:2, :] *= scale  # fx, skew, cx, fy, cy: one scale for both axes keeps pixels square
     K[0, 2] += 0.5 * (w - W * scale)
+    K[:2, 2] -= 0.5
     return K
 
 

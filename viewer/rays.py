@@ -42,13 +42,11 @@ def scale_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.
     """Intrinsics for rendering the same camera at another resolution.
 
     K: [3, 3] for an image of size from_hw = (H, W); returns [3, 3] float64 for to_hw = (H', W'):
-    fx, cx scale by W'/W and fy, cy by H'/H (cx' = cx · W'/W).
+    fx scales by s = W'/W and cx' = (cx + ½)·s − ½ (fy, cy likewise with H'/H).
 
-    Pixel-centre convention: pixels sit at integer coordinates, and this scaling keeps the
-    principal point at the same fraction of the image (cx/W) and the field of view W/fx. The
-    map that sends pixel centres exactly onto pixel centres would be cx' = (cx + ½)·s − ½; the two
-    differ by ½(s − 1) pixels of the new image, i.e. a sub-pixel shift of the whole view, which
-    is what downsampled course data (scaled the same way) contains too.
+    Pixel centres sit at integer coordinates, so pixel u covers [u − ½, u + ½) and the image
+    [−½, W − ½): the map x' = (x + ½)·s − ½ sends that image onto the new one, and the new view
+    sees exactly what the old one saw (same field of view, same principal point).
     """
     K = np.array(K, dtype=np.float64)
     if K.shape != (3, 3):
@@ -56,8 +54,10 @@ def scale_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.
     (H, W), (H2, W2) = from_hw, to_hw
     if min(H, W, H2, W2) < 1:
         raise ValueError(f"image sizes must be positive, got {from_hw} -> {to_hw}")
+    K[:2, 2] += 0.5
     K[0, :] *= W2 / W  # fx, skew, cx
     K[1, :] *= H2 / H  # fy, cy
+    K[:2, 2] -= 0.5
     return K
 
 

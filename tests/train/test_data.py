@@ -98,19 +98,22 @@ def test_npz_size_averages_blocks_and_scales_intrinsics(tmp_path):
     assert scene.images.shape == (2, 2, 2, 3)
     np.testing.assert_allclose(scene.images[:, 0, 0], 0.25, atol=1e-7, rtol=0)
     np.testing.assert_allclose(scene.images[:, 1, 1], 0.0, atol=1e-7, rtol=0)
-    # K scales with the image: fx 10 -> 5, cx = W/2 = 2 -> 1
-    np.testing.assert_allclose(scene.intrinsics, [[5, 0, 1], [0, 5, 1], [0, 0, 1]], atol=1e-6)
+    # K scales with the image: fx 10 -> 5, the file's cx = W/2 = 2 -> 1, the image's centre,
+    # which is pixel coordinate 0.5 with pixel centres at integers
+    np.testing.assert_allclose(scene.intrinsics, [[5, 0, 0.5], [0, 5, 0.5], [0, 0, 1]],
+                               atol=1e-6, rtol=0)
 
 
 def test_resize_with_a_non_integral_factor_keeps_flat_images_flat():
     images = np.full((1, 6, 6, 3), 0.3, np.float32)
     images[..., 2] = 0.9
-    K = np.array([[6.0, 0, 3.0], [0, 6.0, 3.0], [0, 0, 1]])
+    K = np.array([[6.0, 0, 2.5], [0, 6.0, 2.5], [0, 0, 1]])  # principal point in the centre
     resized, K_new = resize_images(images, K, 4)
     assert resized.shape == (1, 4, 4, 3)
     np.testing.assert_allclose(resized[..., 0], 0.3, atol=1e-6, rtol=0)
     np.testing.assert_allclose(resized[..., 2], 0.9, atol=1e-6, rtol=0)
-    np.testing.assert_allclose(K_new, [[4, 0, 2], [0, 4, 2], [0, 0, 1]], atol=1e-12)
+    # fx × 2/3; cx' = (cx + ½)·(2/3) − ½ = 1.5: still the centre of the 4-pixel image
+    np.testing.assert_allclose(K_new, [[4, 0, 1.5], [0, 4, 1.5], [0, 0, 1]], atol=1e-12, rtol=0)
 
 
 def test_scale_multiplies_translations_and_near_far(tmp_path):
@@ -133,8 +136,9 @@ def test_tiny_nerf_npz_converts_opengl_poses_and_builds_intrinsics(tmp_path):
     np.savez(tmp_path / "tiny.npz", images=images, poses=gl, focal=np.float64(7.5))
     scene = load_scene(tmp_path / "tiny.npz")
     np.testing.assert_allclose(scene.poses, cv, atol=1e-6, rtol=0)
-    # fx = fy = focal, cx = W/2 = 4, cy = H/2 = 3
-    np.testing.assert_allclose(scene.intrinsics, [[7.5, 0, 4], [0, 7.5, 3], [0, 0, 1]], atol=1e-6)
+    # fx = fy = focal, cx = W/2 − ½ = 3.5, cy = H/2 − ½ = 2.5 (pixel centres at integers)
+    np.testing.assert_allclose(scene.intrinsics, [[7.5, 0, 3.5], [0, 7.5, 2.5], [0, 0, 1]],
+                               atol=1e-6, rtol=0)
     assert (scene.near, scene.far) == (2.0, 6.0)
     np.testing.assert_array_equal(scene.images, images)
 
@@ -158,8 +162,9 @@ def test_blender_folder_composites_then_downscales_in_json_order(tmp_path):
     expected_poses[:, :3, 3] /= 3.0  # default scale 1/3
     np.testing.assert_allclose(scene.poses, expected_poses, atol=1e-6, rtol=0)
     focal = 0.5 * 4 / math.tan(0.5 * 0.69)  # at the loaded width
-    np.testing.assert_allclose(scene.intrinsics, [[focal, 0, 2], [0, focal, 2], [0, 0, 1]],
-                               rtol=1e-6)
+    # cx = cy = W/2 − ½ at the loaded width: the centre of the 4-pixel image
+    np.testing.assert_allclose(scene.intrinsics, [[focal, 0, 1.5], [0, focal, 1.5], [0, 0, 1]],
+                               rtol=1e-6, atol=0)
     assert (scene.near, scene.far) == (COURSE_NEAR, COURSE_FAR)
 
     white = load_scene(folder / "transforms_train.json", background="white")  # the json works too
@@ -177,8 +182,12 @@ def test_lego_blender_folder_reproduces_lego_100_npz(shared_data):
     reference = np.load(npz)
     np.testing.assert_allclose(from_blender.poses, reference["poses"], atol=1e-6, rtol=0)
     np.testing.assert_allclose(from_blender.images, reference["images"], atol=1 / 255, rtol=0)
-    # 0.5 · 100 / tan(0.5 · camera_angle_x) = 138.889, cx = cy = W/2 = 50
-    np.testing.assert_allclose(from_blender.intrinsics, reference["intrinsics"], atol=1e-3, rtol=0)
+    # 0.5 · 100 / tan(0.5 · camera_angle_x) = 138.889 = the file's fx; cx = cy = W/2 − ½ = 49.5
+    # from both (the file's 50 is the image's centre, pixel centres at u + ½)
+    np.testing.assert_allclose(from_blender.intrinsics, from_npz.intrinsics, atol=1e-3, rtol=0)
+    np.testing.assert_allclose(from_npz.intrinsics[:2, 2], reference["intrinsics"][:2, 2] - 0.5,
+                               atol=1e-6, rtol=0)
+    np.testing.assert_allclose(from_npz.intrinsics[[0, 1], [0, 1]], 138.889, atol=1e-3, rtol=0)
     assert (from_blender.near, from_blender.far) == (from_npz.near, from_npz.far) == (0.667, 2.0)
     # lego cameras sit at radius 1.344 around the origin: the bounds see that
     center, radius = from_npz.scene_bounds()
@@ -319,6 +328,24 @@ def test_save_course_npz_round_trips(tmp_path):
     np.testing.assert_array_equal(back.poses, scene.poses)
     np.testing.assert_array_equal(back.intrinsics, scene.intrinsics)
     np.testing.assert_allclose((back.near, back.far), (scene.near, scene.far), rtol=1e-6)
+    with np.load(path) as raw:  # the file holds Blender's convention: cx = W/2, the centre
+        np.testing.assert_allclose(raw["intrinsics"][:2, 2], 6.0, atol=1e-6, rtol=0)
+
+
+def test_loaded_camera_looks_through_the_image_centre(tmp_path):
+    """A file's cx = W/2 is the centre of the image (Blender: pixel u covers [u, u + 1)), so
+    with an even W the optical axis passes midway between the two middle pixels' rays, and
+    corner rays are mirror images; at the file's cx itself they would be half a pixel off."""
+    import torch
+
+    from train.rays import get_rays
+
+    scene = load_scene(_course_npz(tmp_path / "c.npz", np.zeros((1, 4, 4, 3), np.float32)))
+    K = torch.as_tensor(scene.intrinsics)
+    _, directions = get_rays(4, 4, K, torch.eye(4))
+    torch.testing.assert_close(directions[1:3, 1:3].mean(dim=(0, 1)),
+                               torch.tensor([0.0, 0.0, 1.0]), atol=1e-7, rtol=0)
+    torch.testing.assert_close(directions[0, 0, :2], -directions[3, 3, :2], atol=1e-7, rtol=0)
 
 
 def test_scene_bounds_finds_the_look_at_point():

@@ -81,11 +81,13 @@ def test_shapes_and_intrinsics(scene):
     assert scene.images.shape == (100, 100, 100, 3) and scene.images.dtype == np.float32
     assert scene.poses.shape == (100, 4, 4) and scene.poses.dtype == np.float32
     assert (scene.near, scene.far, scene.name) == (0.667, 2.0, "procedural")
-    # the course camera: fx = fy = 138.889 at 100 px, cx = cy = size/2
-    np.testing.assert_allclose(scene.intrinsics, [[138.889, 0, 50], [0, 138.889, 50], [0, 0, 1]],
+    # the course camera as loaded: fx = fy = 138.889 at 100 px, cx = cy = size/2 − ½ (the
+    # image's centre with pixel centres at integers)
+    np.testing.assert_allclose(scene.intrinsics,
+                               [[138.889, 0, 49.5], [0, 138.889, 49.5], [0, 0, 1]],
                                atol=1e-3, rtol=0)
     np.testing.assert_allclose(procedural_intrinsics(64),
-                               [[138.889 * 0.64, 0, 32], [0, 138.889 * 0.64, 32], [0, 0, 1]],
+                               [[138.889 * 0.64, 0, 31.5], [0, 138.889 * 0.64, 31.5], [0, 0, 1]],
                                atol=1e-3, rtol=0)
     assert scene.images.min() >= 0.0 and scene.images.max() <= 1.0
 

@@ -165,11 +165,12 @@ def test_view_intrinsics_same_aspect_is_scale_intrinsics():
 
 
 def test_view_intrinsics_other_aspect_keeps_square_pixels_and_the_vertical_view():
-    K = procedural_intrinsics(100)  # fx = fy = 138.9, cx = cy = 50
+    K = procedural_intrinsics(100)  # fx = fy = 138.9, cx = cy = 49.5 (the image's centre)
     wide = view_intrinsics(K, (100, 100), (50, 100))  # twice as wide as tall
-    # scaled by the height (0.5): fx = fy = 69.4, cy = 25; the principal point stays centred
-    np.testing.assert_allclose(wide, [[69.444445, 0, 50], [0, 69.444445, 25], [0, 0, 1]],
-                               rtol=1e-7)
+    # scaled by the height (0.5): fx = fy = 69.4; the principal point stays in the centre,
+    # cx = 49.5 of 100 columns, cy = 24.5 of 50 rows (pixel centres at integers)
+    np.testing.assert_allclose(wide, [[69.444445, 0, 49.5], [0, 69.444445, 24.5], [0, 0, 1]],
+                               rtol=1e-7, atol=0)
 
 
 def test_up_vector_and_orbit_camera_start_at_the_first_training_pose():

@@ -63,19 +63,21 @@ def test_get_rays_rejects_bad_shapes():
 def test_scale_intrinsics_entries():
     K = np.array([[100.0, 0, 50], [0, 120.0, 40], [0, 0, 1]])
     scaled = scale_intrinsics(K, (80, 100), (40, 200))  # H halves, W doubles
-    # fx, cx × 2 (W ratio); fy, cy × 0.5 (H ratio); cx' = cx · W'/W
-    np.testing.assert_allclose(scaled, [[200, 0, 100], [0, 60, 20], [0, 0, 1]], atol=1e-12, rtol=0)
+    # fx × 2 (W ratio), fy × 0.5 (H ratio); cx' = (cx + ½)·2 − ½, cy' = (cy + ½)·0.5 − ½
+    np.testing.assert_allclose(scaled, [[200, 0, 100.5], [0, 60, 19.75], [0, 0, 1]], atol=1e-12,
+                               rtol=0)
     np.testing.assert_array_equal(K[0], [100, 0, 50])  # input untouched
 
 
 def test_scale_intrinsics_keeps_rays_of_matching_pixels():
-    # at an integer factor s, pixel (s·u, s·v) of the big image sees the ray of pixel (u, v):
-    # (s·u − s·cx)/(s·fx) = (u − cx)/fx
+    # at an odd integer factor s, pixel (s·u + (s − 1)/2, …) of the big image, the centre of
+    # the s×s block that covers small pixel u, sees its ray:
+    # (s·u + (s − 1)/2 − (s·(cx + ½) − ½))/(s·fx) = (u − cx)/fx
     rng = np.random.default_rng(3)
     K, c2w = course_K(10, 12, 30.0), random_pose(rng)
     _, small = get_rays(10, 12, K, c2w)
     _, big = get_rays(30, 36, scale_intrinsics(K, (10, 12), (30, 36)), c2w)
-    np.testing.assert_allclose(big[::3, ::3], small, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(big[1::3, 1::3], small, atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize("n_samples", [1, 7, 64, 256])
