@@ -68,10 +68,10 @@ def train_section(args) -> list[list]:
         preset = get_preset("fast").replace(eval_every=args.eval_every)
         result = train_scene(scene, preset, out_dir=out, time_budget=budget)
         write_scene_outputs(result, scene, None, out)
-        first_25 = next((t for t, v in result.time_curve if v >= 25.0), None)
+        firsts = [next((f"{t:.0f}" for t, v in result.time_curve if v >= goal), "-")
+                  for goal in (25.0, 28.0)]
         rows.append([name, f"{scene.W}×{scene.H}", f"{budget:.0f}", result.iteration,
-                     result.test_psnr, "-" if first_25 is None else f"{first_25:.0f}",
-                     str(out.relative_to(ROOT))])
+                     result.test_psnr, *firsts, str(out.relative_to(ROOT))])
     return rows
 
 
@@ -366,7 +366,7 @@ def main() -> int:
     if "train" in sections:
         rows = train_section(args)
         print("\n" + table(["scene", "size", "budget s", "iterations", "held-out PSNR",
-                            "s to 25 dB", "outputs"], rows))
+                            "s to 25 dB", "s to 28 dB", "outputs"], rows))
     if "cost" in sections:
         rows = cost_section(args)
         print("\n" + table(["recipe", "s / iteration", "fast's speed-up"], rows))

@@ -24,7 +24,7 @@ Metadata (`metadata_props`; every value is JSON text — json.loads it; `export.
     iteration         all     training iterations of the checkpoint (int or null)
     near, far         scene   sampling bounds along the un-normalised ray direction
     n_samples         scene   samples per ray the model was trained with (default 64)
-    intrinsics        scene   K [3][3]
+    intrinsics        scene   K [3][3], pixel centres at integer coordinates (a Blender file's cx − ½)
     poses             scene   training cameras [N][4][4], camera-to-world, OpenCV axes
     scene_center      scene   [3] centre of the scene, where the orbit camera looks
                               (default [0, 0, 0])

@@ -9,11 +9,35 @@ import numpy as np
 
 from export.files import UserError
 
+PIXEL_CENTER = 0.5
+"""Where a pixel's centre lies in a file's image-plane coordinates (pixel u covers [u, u + 1))."""
+
+
+def from_file_intrinsics(K) -> np.ndarray:
+    """A file's K -> the project's: cx, cy − ½. Returns a float64 copy.
+
+    Files (course and tiny_nerf npz, Blender folders, the poses files we write) give the
+    principal point in image-plane coordinates, as Blender renders: pixel u covers [u, u + 1)
+    and cx = W/2 is the image's centre. The project puts pixel centres at integers (DESIGN.md),
+    so rays through the file's own cx would pass half a pixel off every pixel's centre.
+    """
+    K = np.array(K, dtype=np.float64)
+    K[:2, 2] -= PIXEL_CENTER
+    return K
+
+
+def to_file_intrinsics(K) -> np.ndarray:
+    """The inverse of `from_file_intrinsics` (cx, cy + ½), for writing. A float64 copy."""
+    K = np.array(K, dtype=np.float64)
+    K[:2, 2] += PIXEL_CENTER
+    return K
+
 
 def read_poses_file(path: str | Path) -> dict:
     """A course-format .npz to render: `poses` [N, 4, 4] (or [N, 3, 4]) required, `images`
     [N, H, W, 3|4] (uint8 or float) and `intrinsics` [3, 3] optional. Returns float32 arrays
-    poses, and images [N, H, W, 3] / intrinsics when present. UserError naming the file otherwise.
+    poses, and images [N, H, W, 3] / intrinsics when present (moved to pixel centres at integers,
+    `from_file_intrinsics`). UserError naming the file otherwise.
 
     Shared by `nerf-train render` and `nerf-view --poses` (torch-free, so the viewer can use it).
     """
@@ -50,5 +74,5 @@ def read_poses_file(path: str | Path) -> dict:
         K = arrays["intrinsics"].astype(np.float32)
         if K.shape != (3, 3) or not np.isfinite(K).all():
             raise UserError(f"{path}: 'intrinsics' must be a finite [3, 3] matrix")
-        out["intrinsics"] = K
+        out["intrinsics"] = from_file_intrinsics(K).astype(np.float32)
     return out

@@ -164,7 +164,8 @@ def _add_scene_parser(sub) -> None:
                    help="fast preset: L1 weight on the opacity of background pixels' rays "
                         "(0 = off)")
     p.add_argument("--pixel-jitter", action=argparse.BooleanOptionalAction, default=None,
-                   help="fast preset: train on rays through random points of their pixels")
+                   help="fast preset: train on rays through random points of their pixels "
+                        "(off: on lego_100 it cost ~2 dB, see BENCHMARKS.md)")
     p.add_argument("--tv-weight", type=float, metavar="W",
                    help="fast preset: weight of the total-variation penalty on its feature "
                         "grids (0 = off)")

@@ -35,6 +35,7 @@ import numpy as np
 from PIL import Image
 
 from export.files import UserError, atomic_path
+from export.posefile import from_file_intrinsics, to_file_intrinsics
 
 COURSE_NEAR = 0.667
 COURSE_FAR = 2.0
@@ -46,9 +47,6 @@ PROCEDURAL_NAME = "procedural"
 DEFAULT_HOLDOUT_COUNT = 5
 ROTATION_TOL = 1e-3
 """|RᵀR − I| and |det R − 1| allowed in a pose (float32 files round-trip to ~1e-7)."""
-
-PIXEL_CENTER = 0.5
-"""Where a pixel's centre lies in a file's image-plane coordinates (pixel u covers [u, u + 1))."""
 
 BACKGROUNDS = {"black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0)}
 # OpenGL camera (x right, y up, z backward) -> OpenCV (x right, y down, z forward): negate y, z.
@@ -351,20 +349,6 @@ def resize_images(
     K[1] *= new_H / H
     return np.clip(resized, 0.0, 1.0).astype(np.float32), from_file_intrinsics(K)
 
-
-def from_file_intrinsics(K) -> np.ndarray:
-    """A file's K (image-plane coordinates: pixel u covers [u, u + 1)) -> the project's (pixel
-    centres at integers): cx, cy − ½. Returns a float64 copy."""
-    K = np.array(K, dtype=np.float64)
-    K[:2, 2] -= PIXEL_CENTER
-    return K
-
-
-def to_file_intrinsics(K) -> np.ndarray:
-    """The inverse of `from_file_intrinsics`: cx, cy + ½. Returns a float64 copy."""
-    K = np.array(K, dtype=np.float64)
-    K[:2, 2] += PIXEL_CENTER
-    return K
 
 
 # ---------------------------------------------------------------------------------------------

@@ -50,8 +50,9 @@ class ScenePreset:
     uniform background (no floaters that only the training views' background hides)."""
     pixel_jitter: bool = False
     """Fast field: send each training ray through a random point of its pixel instead of
-    the pixel's centre (instant-ngp): a downsampled image's pixel is the average over its
-    footprint, which centre rays alone can only fit view by view."""
+    the pixel's centre (instant-ngp). Off: with rays through pixel centres it cost ~2 dB on
+    held-out lego_100 views (29.1 vs 31.2 dB at 300 s, BENCHMARKS.md); evaluation renders one
+    ray per pixel centre, which is what centre rays train for."""
     tv_weight: float = 0.0
     """Fast field: weight of a total-variation penalty on the feature grids (smooths cells
     the training rays leave unconstrained, which novel views would see as noise)."""

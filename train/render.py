@@ -8,7 +8,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from export.files import UserError, atomic_path
-from export.posefile import read_poses_file
+from export.posefile import read_poses_file, to_file_intrinsics
 from train.checkpoint import build_model, load_checkpoint
 from train.fit_scene import render_view
 from train.metrics import psnr
@@ -55,7 +55,8 @@ def render_poses_file(checkpoint, poses_path, out_path, chunk=2**15, device="cpu
               "depth": np.stack(depth).astype(np.float32),
               "opacity": np.stack(opacity).astype(np.float32)}
     with atomic_path(out_path) as tmp:
-        np.savez(tmp, **result, poses=data["poses"], intrinsics=K)
+        np.savez(tmp, **result, poses=data["poses"],
+                 intrinsics=to_file_intrinsics(K).astype(np.float32))  # as read_poses_file reads
     if scores:
         print(f"mean PSNR {np.mean(scores):.2f} dB over {len(scores)} views -> {out_path}")
     else:

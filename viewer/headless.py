@@ -17,6 +17,7 @@ import numpy as np
 
 from export.files import UserError, atomic_path, ensure_dir
 from export.posefile import read_poses_file  # noqa: F401  (part of this module's API)
+from export.posefile import to_file_intrinsics
 from viewer.pipeline import (DEFAULT_BLOCK_SAMPLES, DEFAULT_CHUNK, Frame, GpuStage,
                              ScenePipeline, depth_image, onnx_infer, orbit_camera, render_frame, scene_infer,
                              to_uint8, view_intrinsics)
@@ -231,7 +232,8 @@ def render_poses(model, poses, out: Path, width=None, height=None,
               "opacity": np.stack(opacity)}
     if not to_folder:
         with atomic_path(out) as tmp:
-            np.savez(tmp, **result, poses=data["poses"], intrinsics=K.astype(np.float32))
+            np.savez(tmp, **result, poses=data["poses"],  # K as read_poses_file reads it
+                     intrinsics=to_file_intrinsics(K).astype(np.float32))
     where = f"{out}/" if to_folder else str(out)
     if scores:
         print(f"mean PSNR {np.mean(scores):.2f} dB over {len(scores)} views -> {where}")

@@ -15,7 +15,20 @@ def test_reads_poses_images_and_intrinsics(tmp_path):
     np.testing.assert_array_equal(out["poses"][:, 3], [[0, 0, 0, 1]] * 2)
     assert out["images"].shape == (2, 3, 5, 3)
     np.testing.assert_allclose(out["images"], 0.2, atol=1e-7, rtol=0)
-    np.testing.assert_allclose(out["intrinsics"], K, atol=1e-7, rtol=0)
+    # the file's principal point (cx = W/2 = 2.5: the image's centre, pixel u covering
+    # [u, u + 1)) moves to pixel centres at integers, exactly as the scene loaders do
+    np.testing.assert_allclose(out["intrinsics"], [[10, 0, 2], [0, 10, 1], [0, 0, 1]],
+                               atol=1e-7, rtol=0)
+
+
+def test_poses_file_and_scene_loader_agree_on_the_camera(tmp_path):
+    from train.data import load_scene
+
+    K = np.array([[10.0, 0, 2.0], [0, 10.0, 2.0], [0, 0, 1]], np.float32)
+    np.savez(tmp_path / "c.npz", images=np.zeros((1, 4, 4, 3), np.float32),
+             poses=np.eye(4, dtype=np.float32)[None], intrinsics=K)
+    np.testing.assert_allclose(read_poses_file(tmp_path / "c.npz")["intrinsics"],
+                               load_scene(tmp_path / "c.npz").intrinsics, atol=0, rtol=0)
 
 
 def test_poses_only(tmp_path):

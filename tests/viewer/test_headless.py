@@ -85,6 +85,8 @@ def test_poses_npz_matches_nerf_train_render(models, tmp_path, capsys):
             np.testing.assert_allclose(got[key], want[key], atol=RENDER_ATOL, rtol=0, err_msg=key)
         np.testing.assert_array_equal(got["poses"], want["poses"])
         np.testing.assert_allclose(got["intrinsics"], want["intrinsics"], rtol=1e-7)
+        with np.load(models["poses"]) as source:  # written as read: the file's convention
+            np.testing.assert_allclose(got["intrinsics"], source["intrinsics"], rtol=1e-7, atol=0)
         opacity = got["opacity"]
     # non-trivial density, or the comparison would prove little
     assert ((opacity > 0.05) & (opacity < 0.95)).mean() > 0.1
