@@ -18,9 +18,9 @@ other many times over):
           compositing) of the fast model and of the course model, against the torch render
           of the same view (`one_forward_pass` for the course model, `render_view` for the
           fast field, and a plain all-samples torch render), with the PSNR of each.
-- bake:   the course model's baked occupancy grid and the fast model's refined one at several
-          σδ thresholds (int8, early stop), every held-out view: frame time, PSNR change vs
-          the truth, PSNR vs exact.
+- bake:   the course model's baked occupancy grid and the fast model's own and refined ones
+          at several σδ thresholds (fp32 and int8, early stop), every held-out view: frame
+          time, PSNR change vs the truth, PSNR vs exact.
 - plot:   held-out PSNR against wall time for both presets (the course curve comes from a
           `bench/bench_course.py --run` metrics.json, see --course-metrics).
 """
@@ -262,14 +262,9 @@ def bake_section(args) -> list[list]:
 
 def _bake_rows(label, checkpoint: Path, thresholds, scene, args) -> list[list]:
     from export.onnx_export import export_checkpoint
-    from export.runtime import OccupancyGrid, open_model
+    from export.runtime import open_model
     from train.checkpoint import build_model, load_checkpoint
     from train.fit_scene import render_view
-    from train.metrics import psnr
-    from viewer.bake import bake_occupancy, refine_occupancy
-    from viewer.headless import HeadlessRenderer, RenderSettings
-    from viewer.pipeline import onnx_infer
-    from viewer.skipping import SkippingInfer
 
     _, views = split_views(scene.n_views)
     payload = load_checkpoint(checkpoint)
@@ -278,36 +273,55 @@ def _bake_rows(label, checkpoint: Path, thresholds, scene, args) -> list[list]:
     exact = {int(v): render_view(model, scene.poses[v], scene.intrinsics, scene.H, scene.W,
                                  config["near"], config["far"], config["n_samples"]).rgb.numpy()
              for v in views}
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        onnx_path = export_checkpoint(checkpoint, Path(folder) / f"{label}.onnx")
+        for precision in args.bake_precisions:
+            rows += _grid_rows(label, open_model(onnx_path, precision=precision), thresholds,
+                               scene, views, exact, args)
+    return rows
+
+
+def _grid_rows(label, onnx_model, thresholds, scene, views, exact, args) -> list[list]:
+    """One row per grid, early stop on, every held-out view: the model's own grid unchanged
+    (when it has one: the exact viewer) and each baked / refined threshold."""
+    from export.runtime import OccupancyGrid
+    from train.metrics import psnr
+    from viewer.bake import bake_occupancy, refine_occupancy
+    from viewer.headless import HeadlessRenderer, RenderSettings
+    from viewer.pipeline import onnx_infer
+    from viewer.skipping import SkippingInfer
 
     def score(a, b):
         return psnr(float(np.mean((a - b) ** 2)))
 
     rows = []
-    with tempfile.TemporaryDirectory() as folder:
-        onnx_model = open_model(export_checkpoint(checkpoint, Path(folder) / f"{label}.onnx"),
-                                precision="int8")
-        base = onnx_infer(onnx_model)
-        own = OccupancyGrid.from_metadata(onnx_model.metadata)
-        for threshold in thresholds:
-            if own is None:
-                grid = bake_occupancy(base, onnx_model.metadata, sigma_delta=threshold)
-            else:
-                grid = refine_occupancy(base, own, onnx_model.metadata, sigma_delta=threshold)
-            with HeadlessRenderer(onnx_model, RenderSettings(early_stop=args.early_stop)) as r:
-                r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid, args.early_stop)
-                r.render(scene.poses[views[0]], 16, 16)
-                walls, deltas, agreement = [], [], []
-                for v in views:
-                    frame, wall = _best(lambda: r.render(scene.poses[v], scene.H, scene.W,
-                                                         scene.intrinsics), args.repeats)
-                    truth = scene.images[v]
-                    walls.append(1e3 * wall)
-                    deltas.append(score(frame.rgb, truth) - score(exact[int(v)], truth))
-                    agreement.append(score(frame.rgb, exact[int(v)]))
-            rows.append([label, f"{threshold:g}", f"{100 * grid.fraction:.1f} %",
-                         f"{np.mean(walls):.0f} (max {np.max(walls):.0f})",
-                         f"{np.min(deltas):+.3f} … {np.max(deltas):+.3f}",
-                         f"{np.min(agreement):.1f}"])
+    base = onnx_infer(onnx_model)
+    own = OccupancyGrid.from_metadata(onnx_model.metadata)
+    for threshold in ([None] if own is not None else []) + list(thresholds):
+        if threshold is None:
+            grid = own
+        elif own is None:
+            grid = bake_occupancy(base, onnx_model.metadata, sigma_delta=threshold)
+        else:
+            grid = refine_occupancy(base, own, onnx_model.metadata, sigma_delta=threshold)
+        with HeadlessRenderer(onnx_model, RenderSettings(early_stop=args.early_stop)) as r:
+            r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid, args.early_stop)
+            r.render(scene.poses[views[0]], 16, 16)
+            walls, deltas, agreement = [], [], []
+            for v in views:
+                frame, wall = _best(lambda: r.render(scene.poses[v], scene.H, scene.W,
+                                                     scene.intrinsics), args.repeats)
+                truth = scene.images[v]
+                walls.append(1e3 * wall)
+                deltas.append(score(frame.rgb, truth) - score(exact[int(v)], truth))
+                agreement.append(score(frame.rgb, exact[int(v)]))
+        rows.append([label, onnx_model.precision,
+                     "own grid" if threshold is None else f"{threshold:g}",
+                     f"{100 * grid.fraction:.1f} %",
+                     f"{np.mean(walls):.0f} (max {np.max(walls):.0f})",
+                     f"{np.min(deltas):+.3f} … {np.max(deltas):+.3f}",
+                     f"{np.min(agreement):.1f}"])
     return rows
 
 
@@ -350,6 +364,8 @@ def main() -> int:
     p.add_argument("--early-stop", type=float, default=1e-3)
     p.add_argument("--bake-thresholds", default="1e-4,0.03,0.05,0.1",
                    help="bake section: σδ thresholds to compare for the course model")
+    p.add_argument("--bake-precisions", default="fp32,int8",
+                   help="bake section: onnxruntime precisions to run (fp32, int8)")
     p.add_argument("--refine-thresholds", default="0.003,0.01,0.03",
                    help="bake section: σδ thresholds to compare for the fast model's refined grid")
     p.add_argument("--fast-checkpoint", type=Path, default=OUT / "lego_100_300s/checkpoint.pt")
@@ -361,6 +377,7 @@ def main() -> int:
     args.budgets = [float(b) for b in args.budgets.split(",")]
     args.bake_thresholds = [float(b) for b in args.bake_thresholds.split(",")]
     args.refine_thresholds = [float(b) for b in args.refine_thresholds.split(",")]
+    args.bake_precisions = args.bake_precisions.split(",")
     sections = set(args.only.split(","))
     print(f"# bench_fast: {', '.join(sorted(sections))}\n# {machine()}")
     if "train" in sections:
@@ -376,7 +393,8 @@ def main() -> int:
                             "PSNR vs truth", "PSNR vs exact render"], rows))
     if "bake" in sections:
         rows = bake_section(args)
-        print("\n" + table(["model", "bake σδ >", "cells occupied", "frame ms (5 views)",
+        print("\n" + table(["model", "precision", "bake σδ >", "cells occupied",
+                            "frame ms (5 views)",
                             "ΔPSNR vs truth (viewer − exact)", "min PSNR vs exact"], rows))
     if "plot" in sections:
         print(f"\nplot: {plot_section(args)}")

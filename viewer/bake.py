@@ -41,15 +41,16 @@ DEFAULT_PROBES = 8
 DEFAULT_SIGMA_DELTA = 0.05
 """A probe counts as occupied when σ · δ (δ: the model's sample spacing; α ≈ σδ per sample)
 exceeds this (`nerf-view --bake-threshold`). Measured on the course model (BENCHMARKS.md):
-1e-4 keeps 47.7 % of the cells, 0.05 keeps 23 % and halves the frame; what it drops is thin
-fog, which raises PSNR vs the truth by 0 to +0.15 dB (35–50 dB from the exact frame)."""
+1e-4 keeps 36 % of the cells, 0.05 keeps 21 % and ~halves the frame; what it drops is thin
+fog: PSNR vs the truth changes by 0 to +0.05 dB (≥ 46 dB from the exact frame)."""
 REFINE_FACTOR = 2
 """A refined cell is 1/REFINE_FACTOR of the model's own cell per axis."""
-REFINE_SIGMA_DELTA = 0.01
-"""The refinement's default threshold. Measured on the fast lego model (BENCHMARKS.md): 0.01
-drops 38 % of the frame's samples and stays within 0.031 dB (int8: 0.053 dB) of the exact
-render's PSNR vs the truth on all 5 held-out views (≥ 47 dB from the exact frame); 0.05,
-without the dilation that keeps the course bake safe, already costs up to 0.35 dB."""
+REFINE_SIGMA_DELTA = 0.003
+"""The refinement's default threshold. Measured on the fast lego model (BENCHMARKS.md): 0.003
+keeps 17 % of the box's 128³ cells (its own grid: 25 % at 64³), frames 18 % faster, within
+0.022 dB of the exact render's PSNR vs the truth on all 5 held-out views (≥ 62 dB from the
+exact frame); 0.01 is faster still but moves PSNR by up to 0.11 dB, 0.03 by up to 0.41 dB
+(no dilation here, unlike the course bake)."""
 
 
 def _file_digest(path: Path) -> str:
