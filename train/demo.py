@@ -14,6 +14,12 @@ from pathlib import Path
 
 from export.files import UserError, ensure_dir
 
+DEMO_LR_DECAY = 1.0
+"""The demo keeps the fast preset's learning rate constant. The preset anneals it 10× over the
+budget, which suits 5–15 minutes; over the demo's 2 minutes it freezes the grids half-fitted:
+procedural scene, 120 s, held-out PSNR 21.69 dB annealed 10×, 24.24 dB 3×, 28.83 dB constant
+(BENCHMARKS.md)."""
+
 
 def run_demo(out: Path, seconds: float = 120.0, size: int = 100, window: bool | None = None,
              frames: int = 36) -> int:
@@ -24,9 +30,9 @@ def run_demo(out: Path, seconds: float = 120.0, size: int = 100, window: bool | 
 
     out = ensure_dir(out)
     scene = load_scene("procedural", size=size)
-    preset = get_preset("fast")
-    print(f"[1/3] training the fast preset on the procedural scene ({scene.n_views} views, "
-          f"{size}×{size}) for {seconds:.0f} s")
+    preset = get_preset("fast").replace(lr_decay=DEMO_LR_DECAY)
+    print(f"[1/3] training the fast preset (constant learning rate) on the procedural scene "
+          f"({scene.n_views} views, {size}×{size}) for {seconds:.0f} s")
     result = train_scene(scene, preset, out_dir=out, time_budget=seconds)
     write_scene_outputs(result, scene, None, out)
     print(f"      held-out PSNR {result.test_psnr:.2f} dB after {result.iteration} iterations "
