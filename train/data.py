@@ -12,7 +12,7 @@ point is given in image-plane coordinates, where pixel u covers [u, u + 1) and c
 image's centre; in the project's convention the centre of pixel u is u itself. Loaders therefore
 subtract ½ from cx and cy (`from_file_intrinsics`) and `save_course_npz` adds it back. Rays
 through the file's cx would pass half a pixel off every pixel's centre: a different shift in
-world space for every camera, which cost ~2.4 dB on held-out lego views (BENCHMARKS.md).
+world space for every camera, which cost 2.4–4.5 dB on held-out lego views (BENCHMARKS.md).
 
 Sources, chosen by what `load_scene`'s argument is:
     course npz    keys images, poses, intrinsics (+ optional near, far; defaults 0.667 / 2)
@@ -215,8 +215,9 @@ def load_blender(
     path: the folder, or its transforms_*.json. Frames keep the JSON's order (lego_100.npz does:
     r_0 … r_6, r_8, …, not the file names sorted). Each RGBA PNG is composited over `background`
     at full resolution, then box-downscaled to `size`. focal = 0.5·W / tan(0.5·camera_angle_x)
-    at the loaded W, cx = W/2, cy = H/2, then − ½ (pixel centres at integers). Translations and near/far are multiplied by `scale`
-    (at the default 1/3, near/far are exactly the course's 0.667 / 2).
+    at the loaded W, cx = W/2, cy = H/2, then − ½ (pixel centres at integers). Translations
+    and near/far are multiplied by `scale` (at the default 1/3, near/far are exactly the
+    course's 0.667 / 2).
     """
     path = Path(path)
     transforms = path / "transforms_train.json" if path.is_dir() else path
@@ -348,7 +349,6 @@ def resize_images(
     K[0] *= new_W / W
     K[1] *= new_H / H
     return np.clip(resized, 0.0, 1.0).astype(np.float32), from_file_intrinsics(K)
-
 
 
 # ---------------------------------------------------------------------------------------------
