@@ -22,6 +22,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from export.posefile import from_file_intrinsics, to_file_intrinsics
 from viewer.camera import OrbitCamera
 from viewer.rays import get_rays, sample_points, scale_intrinsics, stratified_depths
 
@@ -148,12 +149,10 @@ def view_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.n
     if h * W == w * H:
         return scale_intrinsics(K, from_hw, to_hw)
     scale = h / H
-    K = np.array(K, dtype=np.float64)
-    K[:2, 2] += 0.5  # image-plane coordinates (pixel u covers [u, u + 1)), as scale_intrinsics
+    K = to_file_intrinsics(K)  # image-plane coordinates, as scale_intrinsics scales them
     K[:2, :] *= scale  # fx, skew, cx, fy, cy: one scale for both axes keeps pixels square
     K[0, 2] += 0.5 * (w - W * scale)
-    K[:2, 2] -= 0.5
-    return K
+    return from_file_intrinsics(K)
 
 
 def up_vector(poses) -> np.ndarray:

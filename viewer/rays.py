@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from export.posefile import from_file_intrinsics, to_file_intrinsics
+
 
 def get_rays(H: int, W: int, K, c2w) -> tuple[np.ndarray, np.ndarray]:
     """Rays through every pixel of an H×W image.
@@ -54,11 +56,10 @@ def scale_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.
     (H, W), (H2, W2) = from_hw, to_hw
     if min(H, W, H2, W2) < 1:
         raise ValueError(f"image sizes must be positive, got {from_hw} -> {to_hw}")
-    K[:2, 2] += 0.5
+    K = to_file_intrinsics(K)  # image-plane coordinates, where scaling is exact
     K[0, :] *= W2 / W  # fx, skew, cx
     K[1, :] *= H2 / H  # fy, cy
-    K[:2, 2] -= 0.5
-    return K
+    return from_file_intrinsics(K)
 
 
 def stratified_depths(n_samples: int, near: float, far: float) -> np.ndarray:
