@@ -34,11 +34,12 @@ class ImageFitConfig:
     lr: float = 5e-4
     seed: int = 5670
     device: str = "cpu"
-    precision: str = "bf16"
-    """Matmul precision while training: `bf16` runs the MLP under bf16 autocast (AMX on this
-    CPU; weights, Adam, the loss and the reported PSNR stay fp32). `fp32` is the handout's
+    precision: str = "auto"
+    """Matmul precision while training: `bf16` runs the MLP under bf16 autocast (AMX or
+    AVX512-BF16; weights, Adam, the loss and the reported PSNR stay fp32). `fp32` is the handout's
     plain loop. At the handout's lr, bf16 ends a little lower and a higher lr recovers it
-    (BENCHMARKS.md, image fits)."""
+    (BENCHMARKS.md, image fits). `auto` picks bf16 where the hardware has it, else fp32
+    (emulated bf16 is slower than fp32)."""
     log_every: int = 25
     """Record the PSNR curve every this many iterations."""
 

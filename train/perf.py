@@ -8,7 +8,9 @@ import sys
 
 import torch
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16")
+"""auto: bf16 where the hardware multiplies bf16 natively (AMX or AVX512-BF16 on a CPU, any
+bf16-capable CUDA GPU), fp32 elsewhere: emulated bf16 is slower than fp32 (BENCHMARKS.md)."""
 
 _DONE = False
 
@@ -38,9 +40,27 @@ def tune_allocator() -> bool:
     return ok
 
 
+def bf16_is_native(device: str | torch.device) -> bool:
+    """Whether `device` multiplies bf16 in hardware (AMX / AVX512-BF16 on CPU)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        return torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
+    return False
+
+
+def resolve_precision(precision: str, device: str | torch.device) -> str:
+    """"fp32" or "bf16": `auto` decided for `device`, anything else as given."""
+    if precision == "auto":
+        return "bf16" if bf16_is_native(device) else "fp32"
+    return precision
+
+
 def autocast(precision: str, device: str | torch.device):
     """The context a training forward pass runs in: bf16 autocast for the matmuls (AMX on
-    recent Intel CPUs; weights, optimiser and loss stay fp32) or nothing for fp32."""
-    if precision == "bf16":
+    recent Intel CPUs; weights, optimiser and loss stay fp32) or nothing for fp32; `auto`
+    picks one for the device (resolve_precision)."""
+    if resolve_precision(precision, device) == "bf16":
         return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
     return contextlib.nullcontext()

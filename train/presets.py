@@ -31,7 +31,8 @@ class ScenePreset:
     eval_every: int = 25
     """Evaluate on the held-out views every this many iterations."""
     precision: str = "fp32"
-    """fp32, or bf16 autocast for the network's matmuls (AMX on this CPU)."""
+    """fp32, bf16 autocast for the network's matmuls, or auto: bf16 where the hardware has
+    it (AMX / AVX512-BF16, a bf16 GPU), else fp32 (train.perf.resolve_precision)."""
     chunk: int = 2**15
     """Samples per network call (memory bound, not a quality knob)."""
     seed: int = 0
@@ -77,7 +78,7 @@ class ScenePreset:
             if not ok:
                 raise ValueError(f"{option}: impossible value for preset {self.name!r}")
         if self.precision not in PRECISIONS:
-            raise ValueError(f"--precision must be fp32 or bf16, got {self.precision!r}")
+            raise ValueError(f"--precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.kind == "fast" and self.rays_per_batch is None:
             raise ValueError(f"--rays-per-batch: preset {self.name!r} trains the fast field, "
                              f"which needs ray batches (whole images are the MLP's recipe)")
@@ -104,7 +105,7 @@ PRESETS: dict[str, ScenePreset] = {
     # (visual hull ∧ density) reach the network. Meant to be run with --time-budget.
     "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=1e-2,
                         n_samples=128, rays_per_batch=4096, perturb=True, eval_every=500,
-                        lr_decay=0.1, precision="bf16", prune_below=1e-3),
+                        lr_decay=0.1, precision="auto", prune_below=1e-3),
 }
 
 
