@@ -15,7 +15,7 @@ $(PY):
 # Re-install whenever the project or the pins change; pins live in constraints.txt only.
 $(STAMP): $(PY) pyproject.toml constraints.txt
 	$(PIP) install --quiet --upgrade pip
-	$(PIP) install --quiet -c constraints.txt -e ".[test]"
+	$(PIP) install --quiet -c constraints.txt -e ".[train,test]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -31,11 +31,13 @@ print("loaded:", [name for name in {TORCH_SIDE!r} if name in sys.modules])
 
 
 def test_headless_frame_and_window_set_up_never_import_torch(analytic_models, _gl_session,
-                                                             tmp_path):
-    # _gl_session: skips (with the reason) where no OpenGL 4.3 context can be made
+                                                             env_without, tmp_path):
+    # _gl_session: skips (with the reason) where no OpenGL 4.3 context can be made; the child
+    # runs as in the plain install (`pip install .`): the [train] extra's modules do not import
     out = tmp_path / "frame.png"
     result = subprocess.run([sys.executable, "-c", CHILD, str(analytic_models["scene"]), str(out)],
-                            capture_output=True, text=True, cwd=REPO, timeout=300)
+                            capture_output=True, text=True, cwd=REPO, timeout=300,
+                            env=env_without("torch", "onnxscript", "matplotlib", "skimage"))
     assert result.returncode == 0, result.stderr
     assert out.is_file()
     assert "loaded: []" in result.stdout, result.stdout
