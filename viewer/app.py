@@ -30,6 +30,7 @@ from PIL import Image
 
 from export.format.errors import UserError, atomic_path
 from viewer.camera import OrbitCamera
+from viewer.camera_path import KeyframeRecorder
 from viewer.compositor import Compositor, make_textures
 from viewer.controls import Controls, image_target, scene_target
 from viewer.display import Display
@@ -49,7 +50,8 @@ _BUTTONS = {glfw.MOUSE_BUTTON_LEFT: "left", glfw.MOUSE_BUTTON_RIGHT: "right",
 _KEYS = {glfw.KEY_ESCAPE: "escape", glfw.KEY_Q: "q", glfw.KEY_R: "r", glfw.KEY_S: "s",
          glfw.KEY_1: "1", glfw.KEY_2: "2", glfw.KEY_3: "3", glfw.KEY_KP_1: "1",
          glfw.KEY_KP_2: "2", glfw.KEY_KP_3: "3", glfw.KEY_EQUAL: "+",
-         glfw.KEY_KP_ADD: "+", glfw.KEY_MINUS: "-", glfw.KEY_KP_SUBTRACT: "-"}
+         glfw.KEY_KP_ADD: "+", glfw.KEY_MINUS: "-", glfw.KEY_KP_SUBTRACT: "-",
+         glfw.KEY_K: "k", glfw.KEY_P: "p", glfw.KEY_W: "w"}
 _REPEATING = (glfw.KEY_EQUAL, glfw.KEY_KP_ADD, glfw.KEY_MINUS, glfw.KEY_KP_SUBTRACT)
 """Keys that act again while held (+/-)."""
 
@@ -57,8 +59,8 @@ _REPEATING = (glfw.KEY_EQUAL, glfw.KEY_KP_ADD, glfw.KEY_MINUS, glfw.KEY_KP_SUBTR
 @dataclass
 class AppOptions:
     """Window options. width/height: window size (default: the model's size scaled to about
-    640 pixels); scale: render resolution / window resolution (default: the model's own
-    resolution for scenes, 1 for images); render: how scenes are rendered (the window's
+    640 pixels); scale: render resolution / window resolution (default 1: the full size
+    follows the window; +/- change it); render: how scenes are rendered (the window's
     defaults, RenderSettings.for_window; its chunk also sets image models' chunk)."""
 
     width: int | None = None
@@ -170,9 +172,10 @@ def _open_window(size: tuple[int, int], title: str):
 class App:
     """One window on one model (export.format.runtime.OnnxModel). Use `run()`; see `run_app`."""
 
-    def __init__(self, model, options: AppOptions = AppOptions(), script: list[dict] | None = None):
+    def __init__(self, model, options: AppOptions | None = None,
+                 script: list[dict] | None = None):
         self.model = model
-        self.options = options
+        self.options = options = AppOptions() if options is None else options
         self.metadata = model.metadata
         self.stats = AppStats()
         self.script = Script(script) if script else None
@@ -212,7 +215,7 @@ class App:
 
     def _set_up_image(self) -> float:
         """Pan/zoom over the image; returns the default render scale (the window's own)."""
-        self.pipeline = self.compositor = None
+        self.pipeline = self.compositor = self.path = None
         self.image_view = ImageViewState((int(self.metadata["height"]),
                                           int(self.metadata["width"])), self.window_size)
         self.target = image_target(self.image_view)
@@ -222,13 +225,14 @@ class App:
 
     def _set_up_scene(self) -> float:
         """The pipeline, compositor and orbit camera; returns the default render scale (the
-        model's own resolution, at most the window's)."""
+        window's own: the full size follows the window, +/- choose the scale)."""
         self.pipeline, self.camera = scene_setup(self.model, self.options)
         self.compositor = Compositor(self.ctx)
-        self.target = scene_target(self.camera)
+        self.path = KeyframeRecorder(self.metadata["data_from_world"])
+        self.target = scene_target(self.camera, self.path.frame)
         self.background = self.pipeline.background
         self.samples_per_pixel = self.pipeline.n_samples
-        return min(1.0, max(self.pipeline.train_hw) / max(self.window_size))
+        return 1.0
 
     def _update_pan_speed(self) -> None:
         if self.model.is_image:
@@ -309,7 +313,23 @@ class App:
             self.progressive.coarser()
         elif command.startswith("mode "):
             self.mode = command.split()[1]
+        elif command.startswith("path "):
+            self._path_command(command.split()[1])
         self.dirty = True
+
+    def _path_command(self, what: str) -> None:
+        """K, P, W: viewer.camera_path.KeyframeRecorder on the current view and window size (a
+        minimised window has none: the recorder says so in the title)."""
+        width, height = self.window_size
+        if what == "add":
+            K = self.pipeline.intrinsics(height, width) if width and height else None
+            self.path.add(self.camera.pose(), K, height)
+        elif what == "play":
+            self.path.play()
+        elif what == "write":
+            written = self.path.write(self.options.screenshot_dir, width, height)
+            if written is not None:
+                print(f"camera path -> {written}", flush=True)
 
     def request_screenshot(self, path: Path) -> None:
         self.pending_screenshot = Path(path)
@@ -331,6 +351,8 @@ class App:
 
     def idle(self) -> bool:
         """Nothing moving or rendering, and the full-resolution frame of this view is shown."""
+        if self.path is not None and self.path.frame() is not None:
+            return False  # a camera path is playing
         if self.minimised or 0 in self.window_size:
             return self.active is None
         full = self._key(self.progressive.full_size(self.window_size))
@@ -353,9 +375,9 @@ class App:
                     yield ImagePixels(rgba, time.perf_counter() - start)
 
             return produce
-        pose = self.camera.pose()
         pipeline = self.pipeline
-        K = pipeline.intrinsics(height, width)
+        pose, K = self.path.view(height, width) or (self.camera.pose(),
+                                                    pipeline.intrinsics(height, width))
         return lambda cancelled: pipeline.blocks(pose, height, width, K)
 
     def _request(self) -> None:
@@ -367,7 +389,10 @@ class App:
         if state != self._last_state:
             self._last_state = state
             self._moved_at = now
-        moving = self.controls.dragging or now - self._moved_at < SETTLE_SECONDS
+        # a playing path renders at the full size only: one size per frame, so each frame is
+        # rendered once and no reduced or earlier frame's job is in flight when it moves on
+        playing = self.path is not None and self.path.playing
+        moving = not playing and (self.controls.dragging or now - self._moved_at < SETTLE_SECONDS)
         key = self._key(self._render_size(moving))
         full_key = self._key(self.progressive.full_size(self.window_size))
         if self.shown is not None and self.shown.key in (key, full_key):
@@ -432,9 +457,8 @@ class App:
             color.write(item.rgba.tobytes())
             job.times.inference += item.seconds
         else:  # a viewer.pipeline.SampleBlock
-            self.compositor.composite(item.rgb, item.sigma, item.depths,
-                                      textures=self._textures_for(job),
-                                      first_pixel=item.first_pixel, times=item.times)
+            self.compositor.composite_block(item, textures=self._textures_for(job),
+                                            times=item.times)
             job.times.add(item.times)
 
     def _finish(self, job: Job) -> None:
@@ -448,6 +472,8 @@ class App:
         width, height = job.size
         self.progressive.measured(width * height, max(job.times.total, 1e-6))
         self.frames += 1
+        if self.path is not None:  # the path frame in the job's key (scene_target's state)
+            self.path.shown(job.key[0][-1])  # moves a playing path on, if it is the one due
         self.error = None
         self.failed_key = None
         self.stats.frames = self.frames
@@ -465,11 +491,12 @@ class App:
         if self.shown is not None:
             width, height = self.shown.size
             parts += [f"{width}×{height}", f"{1e3 * self.stats.last_seconds:.0f} ms",
-                      f"{self.samples_per_pixel} spp"]
+                      f"{self.samples_per_pixel} spp",
+                      f"scale {100 * self.progressive.scale:.0f}% (+/-)"]
         if self.active is not None:
             parts.append("refining" if self.active.refine else "moving")
         if not self.model.is_image:
-            parts.append(self.mode)
+            parts += [self.mode] + ([self.path.title()] if self.path.title() else [])
         if self.error:
             parts.append(f"error: {self.error}")
         return " · ".join(parts)
@@ -552,7 +579,14 @@ class App:
             self.error = error
             self.stats.errors.append(error)
         busy = self.script is not None or self.controls.dragging
-        glfw.wait_events_timeout(0.01 if busy else 0.1)
+        timeout = 0.01 if busy else 0.1
+        due = self.path.due_in() if self.path is not None else None
+        if due is not None:  # a playing path: wake when its next frame is due
+            timeout = min(timeout, due)
+        if timeout > 0:
+            glfw.wait_events_timeout(timeout)
+        else:
+            glfw.poll_events()
 
     def close(self) -> None:
         if self.active is not None:
@@ -562,7 +596,7 @@ class App:
         glfw.terminate()
 
 
-def run_app(model, options: AppOptions = AppOptions(),
+def run_app(model, options: AppOptions | None = None,
             script: list[dict] | None = None) -> AppStats:
     """Open the window on `model` (export.format.runtime.OnnxModel) and run until quit.
     script: steps as viewer.script.Script documents (drives input without a person; quits at its

@@ -28,12 +28,14 @@ class Target:
     is_image: bool
 
 
-def scene_target(camera) -> Target:
+def scene_target(camera, playing: Callable[[], object] | None = None) -> Target:
     """Input -> viewer.camera.OrbitCamera: left-drag rotates, right/shift-drag pans, scroll
-    zooms (towards the look-at point, wherever the cursor is)."""
+    zooms (towards the look-at point, wherever the cursor is). playing: what else the picture
+    depends on (the frame of a camera path being played), part of state()."""
+    extra = playing or (lambda: None)
     return Target(rotate=camera.rotate, pan=camera.pan,
                   zoom=lambda steps, x, y: camera.zoom(steps), reset=camera.reset,
-                  state=lambda: tuple(np.round(camera.pose(), 12).ravel().tolist()),
+                  state=lambda: (*np.round(camera.pose(), 12).ravel().tolist(), extra()),
                   is_image=False)
 
 
@@ -47,11 +49,13 @@ class Controls:
     """Maps window events (already translated from glfw codes) to the target and to commands.
 
     Coordinates are framebuffer pixels, y down. `key` returns a command for the app
-    ("quit", "screenshot", "finer", "coarser", "mode rgb|depth|opacity") or None.
+    ("quit", "screenshot", "finer", "coarser", "mode rgb|depth|opacity",
+    "path add|play|write": viewer.camera_path.KeyframeRecorder) or None.
     """
 
     KEYS = {"escape": "quit", "q": "quit", "s": "screenshot", "+": "finer", "-": "coarser",
-            "1": "mode rgb", "2": "mode depth", "3": "mode opacity"}
+            "1": "mode rgb", "2": "mode depth", "3": "mode opacity", "k": "path add",
+            "p": "path play", "w": "path write"}
 
     def __init__(self, target):
         self.target = target
@@ -82,8 +86,8 @@ class Controls:
             self.target.reset()
             return None
         command = self.KEYS.get(name)
-        if command and command.startswith("mode") and self.target.is_image:
-            return None  # an image has no depth or opacity
+        if command and command.startswith(("mode", "path")) and self.target.is_image:
+            return None  # an image has no depth or opacity, nor cameras
         return command
 
     @property

@@ -1,5 +1,6 @@
 """Headless rendering (EGL, no display): one frame, every pose of a course-format file, a
-turntable GIF/MP4, or an image model at any size. Every file is written atomically.
+turntable GIF/MP4, a camera path (viewer.camera_path) as videos or PNG frames, or an image model
+at any size. Every file is written atomically.
 
 Colour conventions: `.npz` outputs hold the raw composite Σ wᵢcᵢ exactly as `nerf-train render`
 (train.render.render_poses_file) saves it; images meant to be looked at (PNG, GIF, MP4) show the
@@ -8,6 +9,7 @@ composite over the model's background colour, as the window does.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import math
 from pathlib import Path
@@ -15,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from export.format.conventions import psnr, view_intrinsics
-from export.format.errors import UserError, atomic_path, check_writable, ensure_dir
+from export.format.errors import (UserError, atomic_folder, atomic_path, check_folder_writable,
+                                  check_writable)
 from export.format.posefile import read_poses_file, render_camera, write_posed_npz
 from export.format.runtime import DEFAULT_CHUNK
 from viewer.compositor import Compositor
@@ -62,7 +65,7 @@ def check_video_output(path: str | Path) -> None:
     wheel ships ffmpeg). A one-line UserError otherwise; never a GIF in place of an MP4."""
     path = Path(path)
     if path.suffix.lower() not in VIDEO_SUFFIXES:
-        raise UserError(f"{path}: a turntable is written as .gif or .mp4, not "
+        raise UserError(f"{path}: a video is written as .gif or .mp4, not "
                         f"'{path.suffix or '(no suffix)'}'")
     check_writable(path)
     if path.suffix.lower() == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
@@ -213,10 +216,14 @@ def render_poses(model, poses, out: Path, width=None, height=None,
     # every view's rgb, depth and opacity (float32) is kept for the .npz and the result
     _check_memory(model, settings, target_hw[0], target_hw[1], 20 * len(data["poses"]))
     if to_folder:
-        ensure_dir(out)
+        check_folder_writable(out)
     compare = "images" in data and target_hw == source_hw
     images, depth, opacity, scores = [], [], [], []
-    with HeadlessRenderer(model, settings) as renderer:
+    # a folder's views appear together at the end (atomic_folder): a failure leaves none;
+    # an earlier run's views beyond this run's count are removed
+    with HeadlessRenderer(model, settings) as renderer, \
+            (atomic_folder(out, stale="view_[0-9][0-9][0-9]*.png") if to_folder
+             else contextlib.nullcontext()) as folder:
         for i, pose in enumerate(tqdm(data["poses"], desc="render", unit="view",
                                       disable=not progress)):
             frame = renderer.render(pose, target_hw[0], target_hw[1], K)
@@ -224,7 +231,8 @@ def render_poses(model, poses, out: Path, width=None, height=None,
             depth.append(frame.depth)
             opacity.append(frame.opacity)
             if to_folder:
-                write_png(out / f"view_{i:03d}.png", frame.over(renderer.pipeline.background))
+                write_png(folder / f"view_{i:03d}.png",
+                          frame.over(renderer.pipeline.background))
             if compare:
                 scores.append(psnr(frame.rgb, data["images"][i]))
                 print(f"view {i}: PSNR {scores[-1]:.2f} dB")
@@ -271,6 +279,68 @@ def render_turntable(model, frames: int, out: Path, width=None, height=None, azi
                                                    renderer.pipeline.background)))
     written = write_video(out, pictures, fps)
     print(f"{frames} frames at {width}×{height} -> {written}")
+    return written
+
+
+def path_outputs(out: Path, views) -> list[tuple[str, Path | str]]:
+    """Where a camera path's views go: the first view at `out`, each further one beside it as
+    <stem>_<view><suffix> (video.mp4, video_depth.mp4, ...). A folder `out` (no suffix) holds
+    numbered PNGs instead: 00000.png, ... for the first view, <view>_00000.png for the others;
+    for a folder the second item is that file-name prefix ("", "depth_")."""
+    if out.suffix == "":
+        return [(view, "" if i == 0 else f"{view}_") for i, view in enumerate(views)]
+    return [(view, out if i == 0 else out.with_name(f"{out.stem}_{view}{out.suffix}"))
+            for i, view in enumerate(views)]
+
+
+def check_path_outputs(out: Path, views) -> None:
+    """Before anything renders: every video of `path_outputs` writable (check_video_output),
+    or the folder creatable; one-line UserError otherwise."""
+    if out.suffix == "":
+        check_folder_writable(out)
+        return
+    for _, path in path_outputs(out, views):
+        check_video_output(path)
+
+
+def render_camera_path(model, path, out: Path, views=("rgb",),
+                       settings: RenderSettings | None = None, progress: bool = True
+                       ) -> list[Path]:
+    """Every camera of `path` (viewer.camera_path.CameraPath, already at its render size) in
+    each of `views` (VIEWS), written as GIF/MP4 videos at path.fps or as PNG frames in a
+    folder (`path_outputs`). settings: None is RenderSettings() (the exact render). Returns
+    the files written (the folder for frames)."""
+    from tqdm.auto import tqdm  # as in render_poses
+
+    settings = RenderSettings() if settings is None else settings
+    height, width = path.hw
+    to_folder = out.suffix == ""
+    check_path_outputs(out, views)
+    kept = 0 if to_folder else 3 * len(path) * len(views)  # every frame's uint8 pictures
+    _check_memory(model, settings, height, width, kept)
+    targets = path_outputs(out, views)
+    pictures: dict[str, list[np.ndarray]] = {view: [] for view in views}
+    # an earlier run's numbered frames (of any view) are removed, so that fewer frames into
+    # the same folder leave exactly the new ones for a %05d assembly
+    frame_names = [f"{prefix}[0-9][0-9][0-9][0-9][0-9]*.png"
+                   for prefix in ("", *(f"{view}_" for view in VIEWS))]
+    with HeadlessRenderer(model, settings) as renderer, \
+            (atomic_folder(out, stale=frame_names) if to_folder
+             else contextlib.nullcontext()) as folder:
+        near, far = renderer.pipeline.near, renderer.pipeline.far
+        for i in tqdm(range(len(path)), desc="camera path", unit="frame",
+                      disable=not progress):
+            frame = renderer.render(path.poses[i], height, width, path.intrinsics[i])
+            for view, target in targets:
+                picture = frame_picture(frame, view, near, far, renderer.pipeline.background)
+                if to_folder:
+                    write_png(folder / f"{target}{i:05d}.png", picture)
+                else:
+                    pictures[view].append(to_uint8(picture))
+    written = [out] if to_folder else [write_video(target, pictures[view], path.fps)
+                                       for view, target in targets]
+    print(f"{len(path)} frames at {width}×{height}, {path.fps:g} fps -> "
+          f"{', '.join(str(p) for p in written)}")
     return written
 
 

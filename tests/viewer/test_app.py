@@ -15,9 +15,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from export.format.conventions import intrinsics_from_vertical_fov, vertical_fov
 from export.format.errors import UserError
 from export.format.runtime import open_model
 from viewer.app import AppOptions, run_app
+from viewer.path_formats import path_cameras, read_path_file
+from viewer.pipeline import orbit_camera
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -55,6 +58,8 @@ def test_window_renders_drags_and_screenshots_under_xvfb(analytic_models, xvfb, 
                     "--height", "120")
     assert result.returncode == 0, result.stderr
     assert result.stderr == ""  # no GL error (ctx.error is checked every loop) nor failed frame
+    # the title at exit: the full size follows the (resized) window, at the scale +/- choose
+    assert "200×130" in result.stdout and "scale 100% (+/-)" in result.stdout, result.stdout
     frames = int(re.search(r"(\d+) frames rendered", result.stdout).group(1))
     assert frames >= 5, result.stdout
     first, turned = _picture(shots["first"]), _picture(shots["turned"])
@@ -81,6 +86,90 @@ def test_image_model_window_pans_under_xvfb(analytic_models, xvfb, tmp_path):
     a, b = _picture(first), _picture(panned)
     assert a.shape == (48, 64, 3) and np.abs(a - b).mean() > 2
     assert a[..., 0][:, -1].mean() > a[..., 0][:, 0].mean()  # red grows to the right
+
+
+def test_keys_add_keyframes_play_and_write_a_camera_path(analytic_models, xvfb, tmp_path):
+    # K at the start view and after a turn, P plays (idle waits for the end), W writes
+    script = [{"wait": "idle"}, {"key": "k"}, {"drag": [60, 60, 120, 75], "steps": 4},
+              {"wait": "idle"}, {"key": "k"}, {"key": "p"}, {"wait": "frame"},
+              {"wait": "idle"}, {"key": "w"}, {"sleep": 0.05}]
+    result = window(analytic_models["scene"], xvfb, tmp_path, script, "--width", "80",
+                    "--height", "60", "--screenshot-dir", str(tmp_path))
+    assert result.returncode == 0 and result.stderr == "", result.stderr
+    (written,) = tmp_path.glob("camera_path-*.json")
+    assert f"camera path -> {written}" in result.stdout
+    assert "path: 2 keyframes (path -> camera_path-" in result.stdout  # the title at exit
+    model = open_model(analytic_models["scene"])
+    path = path_cameras(read_path_file(written), model.metadata)
+    assert len(path) == 24 and path.hw == (60, 80)  # one second from keyframe to keyframe
+    start = orbit_camera(model.metadata).pose()  # the window's first view is the first keyframe
+    np.testing.assert_allclose(path.poses[0], start, atol=1e-6, rtol=0)
+    fov = vertical_fov(model.metadata["intrinsics"], int(model.metadata["height"]))
+    np.testing.assert_allclose(path.intrinsics[0], intrinsics_from_vertical_fov(fov, 80, 60),
+                               atol=1e-6, rtol=0)  # the window's view of the training camera
+    assert np.abs(path.poses[-1] - start).max() > 0.1  # the turn
+
+
+PLAYBACK = r"""
+import json, sys, time
+from export.format.runtime import open_model
+from viewer import app as viewer_app
+
+app = viewer_app.App(open_model(sys.argv[1]), viewer_app.AppOptions(width=96, height=72))
+playing = lambda: app.path.title().startswith("path: playing")
+drawn, waits = [], []
+finish, wait = app._finish, viewer_app.glfw.wait_events_timeout
+
+
+def finished(job):  # the camera-path frame (scene_target's state) of every picture shown
+    if playing():
+        drawn.append(job.key[0][-1])
+    finish(job)
+
+
+def waited(seconds):
+    if playing():
+        waits.append(seconds)
+    wait(seconds)
+
+
+app._finish, viewer_app.glfw.wait_events_timeout = finished, waited
+try:
+    app.command("path add")
+    app.camera.azimuth += 40.0
+    app.command("path add")
+    app.command("path play")
+    start = time.perf_counter()
+    while playing() and time.perf_counter() - start < 60:
+        app._iterate()
+    seconds = time.perf_counter() - start
+    print(json.dumps({"drawn": drawn, "waits": waits, "seconds": seconds,
+                      "title": app.path.title()}), flush=True)
+    app.window_size = (96, 0)  # minimised: no size for K or W
+    app.command("path write")
+    app.command("path add")
+    print(json.dumps({"title": app.path.title(), "keyframes": len(app.path.poses)}), flush=True)
+finally:
+    app.close()
+"""
+
+
+def test_a_playing_path_shows_every_frame_once_in_order_at_its_fps(analytic_models, xvfb,
+                                                                   tmp_path):
+    # no --script (which polls every 10 ms): the loop's own waits set the pace
+    result = subprocess.run([sys.executable, "-c", PLAYBACK, str(analytic_models["scene"])],
+                            capture_output=True, text=True, cwd=REPO, timeout=120,
+                            env={**os.environ, "DISPLAY": xvfb})
+    assert result.returncode == 0, result.stderr
+    played, minimised = (json.loads(line) for line in result.stdout.splitlines()[-2:])
+    assert played["title"] == "path: 2 keyframes (path played)", played
+    # every frame once, in order: no reduced picture first, no frame skipped
+    assert played["drawn"] == list(range(24)), played["drawn"]
+    # while playing the loop sleeps only until the next frame is due (not its idle 0.1 s) ...
+    assert max(played["waits"]) <= 1 / 24 + 1e-9, played["waits"]
+    assert played["seconds"] >= 23 / 24  # ... and never plays faster than 24 fps
+    # W and K in a window with no size (minimised) say so instead of failing
+    assert minimised["keyframes"] == 2 and "no size" in minimised["title"], minimised
 
 
 def test_an_inference_error_is_shown_not_a_crash(analytic_models, xvfb, tmp_path):

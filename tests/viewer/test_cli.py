@@ -43,6 +43,17 @@ def test_help_lists_the_modes_and_controls(capsys):
         assert fragment in out
 
 
+def test_help_says_where_w_writes_and_what_a_camera_path_sets(capsys, monkeypatch):
+    monkeypatch.setattr(cli, "NGP_OFFSET", (1.0, 2.0, 3.0))  # the default shown is the constant
+    with pytest.raises(SystemExit):
+        run(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "W writes the camera path" in out
+    assert "a nerfstudio camera path: its render_width" in out
+    assert "a nerfstudio camera path: its render_height" in out
+    assert "(default 1 2 3, instant-ngp's)" in out
+
+
 @pytest.mark.parametrize("argv, fragment", [
     (["m.onnx", "--out", "a.png"], "--out needs --headless"),
     (["m.onnx", "--turntable", "4"], "--turntable needs --headless"),

@@ -17,6 +17,7 @@ import torch
 from PIL import Image
 
 from export.onnx_export import export_checkpoint
+from export.format.errors import UserError
 from export.format.runtime import open_model
 from train import cli as train_cli
 from train.checkpoint import save_checkpoint
@@ -27,6 +28,7 @@ from train.models import ImageMLP, ImageMLPConfig, NerfConfig, NerfMLP
 from train.procedural import (FAR, NEAR, make_procedural_scene, procedural_intrinsics,
                               procedural_poses)
 from viewer import cli
+from viewer.headless import check_video_output
 from viewer.image_view import grid_coords, render_image
 from viewer.pipeline import to_uint8
 
@@ -117,11 +119,14 @@ def test_orbit_options_move_the_camera(models, tmp_path):
 
 def test_poses_to_a_folder_writes_one_png_per_view(models, tmp_path, capsys):
     out = tmp_path / "renders"
+    out.mkdir()  # an earlier run's six views: the three beyond this run's go, notes.txt stays
+    for name in [f"view_{i:03d}.png" for i in range(6)] + ["notes.txt"]:
+        (out / name).write_bytes(b"earlier")
     assert view([models["scene"], "--headless", "--poses", models["poses"], "--out", out,
                  "--quiet"]) == 0
     assert len(psnr_lines(capsys.readouterr().out)) == 3
-    assert sorted(p.name for p in out.iterdir()) == ["view_000.png", "view_001.png",
-                                                     "view_002.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "view_000.png",
+                                                     "view_001.png", "view_002.png"]
     assert Image.open(out / "view_001.png").size == (SIZE, SIZE)
 
 
@@ -256,3 +261,8 @@ def test_bake_caches_next_to_the_model_per_threshold(models, tmp_path, capsys):
         out = capsys.readouterr().out
         assert ("baking an occupancy grid" in out) == bakes, out  # cached, unless it changed
         assert cache.is_file()
+
+
+def test_the_video_suffix_message_fits_turntables_and_camera_paths(tmp_path):
+    with pytest.raises(UserError, match=r": a video is written as \.gif or \.mp4, not '\.webm'"):
+        check_video_output(tmp_path / "path.webm")
