@@ -9,6 +9,12 @@ SSBOs), `dispatch` (run the shader; waits for the GPU so the time is the shader'
 (SSBO -> numpy). With `times` (a viewer.pipeline.StageTimes) the seconds of upload and of
 dispatch + read are added to times.upload and times.compositing. Buffers are kept and grown,
 never re-created per frame.
+
+`composite_packed` is the same for packed samples (what viewer.skipping evaluates: per ray only
+the samples it sent to the network, CSR-style, with their index into the shared depths): the
+shader walks only those, in work and upload ∝ the evaluated samples instead of rays × N, with
+the dense result bit for bit (a skipped sample has σ = 0: α = 0 adds nothing).
+`composite_block` takes a viewer.pipeline.SampleBlock of either form.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ LOCAL_SIZE_X = 64
 
 RAY_OUT_FLOATS = 5  # r, g, b, depth, opacity
 FLOAT_BYTES = 4
-_BINDINGS = {"rgb": 0, "sigma": 1, "depths": 2, "out": 3}
+_BINDINGS = {"rgb": 0, "sigma": 1, "depths": 2, "out": 3, "sample": 4, "ray_start": 5}
 
 
 @dataclass(frozen=True)
@@ -35,6 +41,7 @@ class Batch:
     n_rays: int
     n_samples: int
     per_ray_depths: bool
+    packed: bool = False
 
 
 def make_textures(ctx, width: int, height: int):
@@ -58,12 +65,13 @@ class Compositor:
         self.ctx = ctx
         self.local_size_x = int(local_size_x)
         self._programs = {
-            images: ctx.compute_shader(load_shader_source("composite.comp", {
+            (images, packed): ctx.compute_shader(load_shader_source("composite.comp", {
                 "LOCAL_SIZE_X": self.local_size_x,
                 "LAST_DELTA": LAST_DELTA,
                 "OUTPUT_IMAGES": images,
+                "PACKED": packed,
             }))
-            for images in (False, True)
+            for images in (False, True) for packed in (False, True)
         }
         self._buffers: dict[str, object] = {}
         self._dummy_depth = None
@@ -97,6 +105,52 @@ class Compositor:
             if times is not None:
                 times.upload += uploaded - began
                 times.compositing += time.perf_counter() - uploaded
+        if textures is not None:
+            return None
+        if len(parts) == 1:
+            return parts[0]
+        return tuple(np.concatenate(column) for column in zip(*parts))
+
+    def composite_block(self, block, textures=None, times=None):
+        """`composite` or `composite_packed` of a viewer.pipeline.SampleBlock (dense or packed),
+        its rays landing on pixels block.first_pixel + r with textures."""
+        if block.packed:
+            return self.composite_packed(block.rgb, block.sigma, block.sample, block.ray_start,
+                                         block.depths, textures, block.first_pixel, times)
+        return self.composite(block.rgb, block.sigma, block.depths, textures, block.first_pixel,
+                              times)
+
+    def composite_packed(self, rgb, sigma, sample, ray_start, depths, textures=None,
+                         first_pixel: int = 0, times=None):
+        """`composite` for packed samples: ray r has entries ray_start[r] .. ray_start[r+1] − 1
+        of rgb [k, 3], sigma [k] and sample [k] (indices into depths [N], increasing along a
+        ray). ray_start: [n_rays + 1] from 0 to k. Same outputs as `composite` on the dense
+        arrays with σ = 0 (and any colour) at the samples not listed."""
+        rgb, sigma, sample, ray_start, depths = self._check_packed(rgb, sigma, sample, ray_start,
+                                                                   depths)
+        color_texture, depth_texture = textures if textures is not None else (None, None)
+        n_rays, parts = len(ray_start) - 1, []
+        limit = self.max_block_bytes // (3 * FLOAT_BYTES)  # samples per batch: rgb is the largest
+        start = 0
+        while start < max(n_rays, 1):
+            # the most rays from `start` whose samples (and outputs) fit one storage block
+            stop = int(np.searchsorted(ray_start, ray_start[start] + limit, side="right")) - 1
+            stop = min(max(stop, start + 1), n_rays, start + self.max_rays_per_batch(1))
+            if stop > start and ray_start[stop] - ray_start[start] > limit:
+                raise ValueError(f"one ray has {ray_start[stop] - ray_start[start]} samples, "
+                                 f"more than one shader-storage block holds ({limit})")
+            began = time.perf_counter()
+            first, last = int(ray_start[start]), int(ray_start[max(stop, start)])
+            batch = self._upload_packed(rgb[first:last], sigma[first:last], sample[first:last],
+                                        ray_start[start:stop + 1] - ray_start[start], depths)
+            uploaded = time.perf_counter()
+            self.dispatch(batch, color_texture, depth_texture, first_pixel + start, sync=True)
+            if textures is None:
+                parts.append(self.read(batch))
+            if times is not None:
+                times.upload += uploaded - began
+                times.compositing += time.perf_counter() - uploaded
+            start = max(stop, start + 1)
         if textures is not None:
             return None
         if len(parts) == 1:
@@ -138,6 +192,32 @@ class Compositor:
                              f"{[n_rays, n_samples]}, got {list(depths.shape)}")
         return rgb, sigma, depths
 
+    @staticmethod
+    def _check_packed(rgb, sigma, sample, ray_start, depths):
+        rgb, sigma, depths = (np.ascontiguousarray(a, dtype=np.float32) for a in (rgb, sigma, depths))
+        sample = np.ascontiguousarray(sample, dtype=np.uint32)
+        ray_start = np.ascontiguousarray(ray_start, dtype=np.uint32)
+        k = sigma.shape[0] if sigma.ndim == 1 else -1
+        if rgb.shape != (k, 3) or sample.shape != (k,):
+            raise ValueError(f"packed rgb [k, 3], sigma [k], sample [k] disagree: "
+                             f"{list(rgb.shape)}, {list(sigma.shape)}, {list(sample.shape)}")
+        if depths.ndim != 1 or depths.size < 1:
+            raise ValueError(f"packed samples need shared depths [N], got {list(depths.shape)}")
+        if ray_start.ndim != 1 or ray_start.size < 1 or ray_start[0] != 0 \
+                or ray_start[-1] != k or np.any(np.diff(ray_start.astype(np.int64)) < 0):
+            raise ValueError(f"ray_start must rise from 0 to {k} (the samples listed)")
+        if k and int(sample.max()) >= depths.size:
+            raise ValueError(f"sample indices must be below N = {depths.size}")
+        return rgb, sigma, sample, ray_start, depths
+
+    def _upload_packed(self, rgb, sigma, sample, ray_start, depths) -> Batch:
+        """Write one packed batch (rays ray_start[0] .. of one call) into the input buffers."""
+        for name, array in (("rgb", rgb), ("sigma", sigma), ("sample", sample),
+                            ("ray_start", ray_start), ("depths", depths)):
+            if array.nbytes:
+                self._buffer(name, array.nbytes).write(array)
+        return Batch(len(ray_start) - 1, depths.size, False, packed=True)
+
     def upload(self, rgb, sigma, depths) -> Batch:
         """Write one batch (at most max_rays_per_batch(N) rays) into the input buffers."""
         rgb, sigma, depths = self._check(rgb, sigma, depths)
@@ -168,13 +248,17 @@ class Compositor:
         if batch.n_rays == 0:
             return
         images = color_texture is not None
-        program = self._programs[images]
+        program = self._programs[images, batch.packed]
         program["n_rays"].value = batch.n_rays
         program["n_samples"].value = batch.n_samples
-        program["per_ray_depths"].value = batch.per_ray_depths
-        self._buffers["rgb"].bind_to_storage_buffer(_BINDINGS["rgb"])
-        self._buffers["sigma"].bind_to_storage_buffer(_BINDINGS["sigma"])
-        self._buffers["depths"].bind_to_storage_buffer(_BINDINGS["depths"])
+        inputs = ("rgb", "sigma", "depths", "sample", "ray_start") if batch.packed else (
+            "rgb", "sigma", "depths")
+        if not batch.packed:  # the packed shader has no per-ray depths (the uniform is gone)
+            program["per_ray_depths"].value = batch.per_ray_depths
+        for name in inputs:
+            if name not in self._buffers:  # a batch without samples wrote nothing
+                self._buffer(name, 16)
+            self._buffers[name].bind_to_storage_buffer(_BINDINGS[name])
         if images:
             self._check_textures(color_texture, depth_texture, first_pixel + batch.n_rays)
             if depth_texture is None:

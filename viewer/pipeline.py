@@ -22,11 +22,16 @@ Two calling conventions, one per level:
   building samples -> rays, the network -> inference). `DenseInfer` evaluates every sample;
   viewer.skipping.SkippingInfer evaluates only those in occupied cells and stops rays that are
   already opaque. The compositor is not touched by either: it treats σ ≤ 0 as empty.
+  An infer that also has `infer_packed(origins, directions, times) -> viewer.skipping.Packed`
+  (SkippingInfer) gives the pipeline only its evaluated samples: its blocks are packed, and
+  their upload and compositing cost ∝ the samples evaluated, not rays × N.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
@@ -35,7 +40,7 @@ import numpy as np
 from export.format.conventions import view_intrinsics
 from export.format.errors import check_memory
 from export.format.occupancy import OccupancyGrid
-from export.format.runtime import DEFAULT_CHUNK
+from export.format.runtime import DEFAULT_CHUNK, default_threads
 from viewer.bake import cached_occupancy
 from viewer.camera import MAX_ELEVATION, OrbitCamera
 from viewer.rays import get_rays, sample_points, stratified_depths
@@ -45,9 +50,13 @@ Infer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 """points [n, 3], raw directions [n, 3] (float32) -> rgb [n, 3] in [0, 1], sigma [n] raw density
 (no ReLU). May be called with any n >= 0."""
 
-DEFAULT_BLOCK_SAMPLES = 2**18
-"""Samples per pipeline block (≈ 7 MiB of rgb + σ): how much a frame advances between the points
-where a window's worker may abandon it, and what the GPU gets per upload."""
+DEFAULT_BLOCK_SAMPLES = 2**20
+"""Samples (rays × N) per pipeline block (≈ 16 MiB of rgb + σ when dense; packed blocks hold only
+the evaluated ones): how much a frame advances between the points where a window's worker may
+abandon it, and what the GPU gets per upload. Larger blocks mean fewer, larger onnxruntime calls:
+with skipping a block sends only its evaluated samples, a small fraction of it, so a smaller block
+makes calls too small to pay for their overhead (measured: BENCHMARKS.md, "Viewer frame time at
+size")."""
 MIN_BAKED_FRACTION = 1e-4
 """A baked grid with fewer occupied cells than this (26 of 64³: one probe hit, dilated, keeps
 27) is taken for a bake that found nothing, and not used (`model_occupancy`)."""
@@ -84,8 +93,8 @@ class RenderSettings:
 class StageTimes:
     """Seconds spent per stage (summed over the blocks of a frame)."""
 
-    rays: float = 0.0  # rays, depths, sample points, per-sample directions (numpy)
-    inference: float = 0.0  # the network: onnxruntime (with skipping: its lookups too)
+    rays: float = 0.0  # rays, depths, sample points (with skipping: the occupied ones; numpy)
+    inference: float = 0.0  # the network: onnxruntime (with early stop: the march too)
     upload: float = 0.0  # numpy -> shader-storage buffers
     compositing: float = 0.0  # compute-shader dispatch, finished, plus the read-back if any
 
@@ -108,18 +117,31 @@ class StageTimes:
 @dataclass
 class SampleBlock:
     """Network outputs for the pixels first_pixel .. first_pixel + n_rays − 1 of a frame
-    (row-major from the top-left). rgb: [n_rays, N, 3]; sigma: [n_rays, N] raw; depths: [N]
-    shared by every ray. times: the rays and inference stages of this block."""
+    (row-major from the top-left). Dense: rgb [n_rays, N, 3], sigma [n_rays, N] raw. Packed
+    (sample and ray_start given, viewer.skipping.Packed): rgb [k, 3], sigma [k] of the evaluated
+    samples only, sample [k] their depth indices, ray_start [n_rays + 1]. depths: [N] shared by
+    every ray. times: the rays and inference stages of this block."""
 
     first_pixel: int
     rgb: np.ndarray
     sigma: np.ndarray
     depths: np.ndarray
     times: StageTimes = field(default_factory=StageTimes)
+    sample: np.ndarray | None = None
+    ray_start: np.ndarray | None = None
+
+    @property
+    def packed(self) -> bool:
+        return self.ray_start is not None
 
     @property
     def n_rays(self) -> int:
-        return int(self.sigma.shape[0])
+        return int(len(self.ray_start) - 1 if self.packed else self.sigma.shape[0])
+
+    @property
+    def n_evaluated(self) -> int:
+        """Samples whose network outputs the block holds."""
+        return int(self.sigma.size)
 
 
 @dataclass
@@ -132,6 +154,8 @@ class Frame:
     opacity: np.ndarray
     times: StageTimes
     samples_per_pixel: int
+    evaluated_per_pixel: float | None = None
+    """Samples sent to the network per pixel (mean): samples_per_pixel minus what was skipped."""
 
     def over(self, background) -> np.ndarray:
         """[H, W, 3] rgb + (1 − opacity)·background, clipped to [0, 1]: what the window shows."""
@@ -141,13 +165,64 @@ class Frame:
 
 # --- inference ---------------------------------------------------------------------------------
 
-def onnx_infer(model, chunk: int = DEFAULT_CHUNK) -> Infer:
-    """The network of an export.format.runtime.OnnxModel, run in chunks of `chunk` samples."""
+_POOLS: dict[tuple[int, str], ThreadPoolExecutor] = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _pool(workers: int, name: str = "nerf-onnx-infer") -> ThreadPoolExecutor:
+    """One thread pool per (size, purpose), shared by every pipeline of the process (its
+    threads idle between frames). Their tasks never wait on tasks of the same pool."""
+    with _POOLS_LOCK:
+        if (workers, name) not in _POOLS:
+            _POOLS[workers, name] = ThreadPoolExecutor(workers, thread_name_prefix=name)
+        return _POOLS[workers, name]
+
+
+def session_threads(model) -> int:
+    """The intra-op threads of an OnnxModel's onnxruntime session (1 when it cannot say)."""
+    try:
+        return max(1, int(model.session.get_session_options().intra_op_num_threads))
+    except (AttributeError, TypeError, ValueError):  # a stand-in model without a real session
+        return 1
+
+
+def onnx_infer(model, chunk: int = DEFAULT_CHUNK, workers: int | None = None) -> Infer:
+    """The network of an export.format.runtime.OnnxModel, run in chunks of `chunk` samples.
+
+    workers: onnxruntime calls run side by side (threads; onnxruntime releases the GIL), the
+    samples split evenly between them. None: every core this process may use when the session
+    is single-threaded (open_model(threads=1)), else 1. Single-threaded calls side by side cost
+    less CPU per sample than one multi-threaded call, because the grid lookups (GridSample)
+    parallelise only over their 2 feature channels (measured: BENCHMARKS.md, "Viewer frame
+    time at size")."""
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    if workers is None:
+        workers = max(1, default_threads() // session_threads(model))
+    if int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    chunk, workers = int(chunk), int(workers)
+    if workers == 1:
+        return lambda points, directions: model.run(points, directions, chunk=chunk)
+    pool = _pool(workers)
 
     def infer(points: np.ndarray, directions: np.ndarray):
-        return model.run(points, directions, chunk=int(chunk))
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        directions = np.ascontiguousarray(directions, dtype=np.float32)
+        n = len(points)
+        parts = max(workers, -(-n // chunk)) if n else 1
+        bounds = np.linspace(0, n, parts + 1).round().astype(int)
+        rgb = np.empty((n, 3), np.float32)
+        sigma = np.empty(n, np.float32)
+
+        def run(k):
+            a, b = bounds[k], bounds[k + 1]
+            if b > a:
+                rgb[a:b], sigma[a:b] = model.run_chunk(points[a:b], directions[a:b])
+
+        for done in [pool.submit(run, k) for k in range(parts)]:
+            done.result()  # re-raises a failed call's error here
+        return rgb, sigma
 
     return infer
 
@@ -319,6 +394,9 @@ class ScenePipeline:
         setup = time.perf_counter() - start
         step = rays_per_block or self.rays_per_block()
         n_rays, n_samples = height * width, self.n_samples
+        if hasattr(self.infer, "prepare"):
+            yield from self._overlapped_blocks(origins, directions, step, setup)
+            return
         for first in range(0, n_rays, step):
             times = StageTimes(rays=setup)
             setup = 0.0
@@ -328,6 +406,35 @@ class ScenePipeline:
             yield SampleBlock(first, np.asarray(rgb, np.float32).reshape(n_block, n_samples, 3),
                               np.asarray(sigma, np.float32).reshape(n_block, n_samples),
                               self.depths, times)
+
+    def _overlapped_blocks(self, origins, directions, step: int, setup: float):
+        """Packed blocks of a skipping infer (viewer.skipping.SkippingInfer), the numpy half of
+        the next block (`prepare`: its candidate samples, single-threaded) built in a helper
+        thread while the network runs on this one (`evaluate`), which would otherwise leave a
+        core idle. Its seconds go to times.rays, the network's to times.inference: they
+        overlap, so their sum can exceed the block's wall time. A generator closed early (a
+        cancelled window frame) leaves at most one block's preparation to finish unused."""
+        n_rays = origins.shape[0]
+
+        def prepare(first):
+            start = time.perf_counter()
+            prepared = self.infer.prepare(origins[first:first + step],
+                                          directions[first:first + step])
+            return prepared, time.perf_counter() - start
+
+        pool = _pool(1, "nerf-onnx-prepare")
+        starts = list(range(0, n_rays, step))
+        pending = pool.submit(prepare, 0) if starts else None
+        for k, first in enumerate(starts):
+            prepared, seconds = pending.result()
+            pending = pool.submit(prepare, starts[k + 1]) if k + 1 < len(starts) else None
+            times = StageTimes(rays=setup + seconds)
+            setup = 0.0
+            start = time.perf_counter()
+            packed = self.infer.evaluate(prepared)
+            times.inference += time.perf_counter() - start
+            yield SampleBlock(first, packed.rgb, packed.sigma, self.depths, times,
+                              packed.sample, packed.ray_start)
 
 
 def render_frame(pipeline: ScenePipeline, compositor, pose, height: int, width: int,
@@ -340,13 +447,16 @@ def render_frame(pipeline: ScenePipeline, compositor, pose, height: int, width: 
     depth = np.empty(n_pixels, np.float32)
     opacity = np.empty(n_pixels, np.float32)
     times = StageTimes()
+    evaluated = 0
     for block in pipeline.blocks(pose, height, width, K):
         pixels = slice(block.first_pixel, block.first_pixel + block.n_rays)
-        rgb[pixels], depth[pixels], opacity[pixels] = compositor.composite(
-            block.rgb, block.sigma, block.depths, times=block.times)
+        rgb[pixels], depth[pixels], opacity[pixels] = compositor.composite_block(
+            block, times=block.times)
         times.add(block.times)
+        evaluated += block.n_evaluated
     return Frame(rgb.reshape(height, width, 3), depth.reshape(height, width),
-                 opacity.reshape(height, width), times, pipeline.n_samples)
+                 opacity.reshape(height, width), times, pipeline.n_samples,
+                 evaluated / max(n_pixels, 1))
 
 
 def depth_image(depth: np.ndarray, near: float, far: float) -> np.ndarray:

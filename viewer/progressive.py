@@ -2,7 +2,8 @@
 
 While the view changes, frames are requested at a resolution sized from the measured throughput
 so one takes about INTERACTIVE_SECONDS; once the view has been still for the window's settle time
-the full resolution (window size × scale) follows. Pure: unit-tested without a window.
+the full resolution (window size × scale: it follows the window, `+`/`-` choose the scale, the
+title shows it) follows. Pure: unit-tested without a window.
 """
 
 from __future__ import annotations
@@ -16,6 +17,9 @@ INTERACTIVE_SECONDS = 0.08
 SCALE_STEP = math.sqrt(2.0)
 """+/- change the render's pixel count by 2×."""
 MIN_SCALE = 1.0 / 32.0
+MIN_INTERACTIVE = 1.0 / 16.0
+"""The smallest interactive frame per side, as a fraction of the full one: an 800-pixel window
+still moves at 50 pixels (a first picture within ~INTERACTIVE_SECONDS at any window size)."""
 
 
 class Progressive:
@@ -36,7 +40,7 @@ class Progressive:
             factor = 0.25
         else:
             factor = math.sqrt(self.pixels_per_second * INTERACTIVE_SECONDS / (w * h))
-        factor = float(np.clip(factor, 1.0 / 8.0, 1.0))
+        factor = float(np.clip(factor, MIN_INTERACTIVE, 1.0))
         return max(1, round(w * factor)), max(1, round(h * factor))
 
     def finer(self) -> None:

@@ -12,14 +12,17 @@ parity with the torch reference are untouched.
   colour (and opacity) change by less than `early_stop`.
 
 `SkippingInfer` is a ray-level infer (the convention of viewer/pipeline.py): the pipeline calls
-`infer_rays(origins, directions, times)`, so only the samples on each ray's stretch inside the
-grid's box are built and looked up, instead of the dense points of every sample. `__call__` on
-dense points gives the same result.
+`infer_packed(origins, directions, times)`, so only the samples on each ray's stretch inside the
+grid's box are built and looked up, instead of the dense points of every sample, and only the
+evaluated samples come back (`Packed`: CSR by ray, what viewer.compositor composites in work ∝
+them). `infer_rays` scatters them into the dense layout; `__call__` on dense points gives the
+same result.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,6 +40,37 @@ def box_interval(grid: OccupancyGrid, origins: np.ndarray, directions: np.ndarra
         b = (grid.center + half - origins) * inverse
         # fmax/fmin skip the NaNs of 0·inf (a ray parallel to a face, starting on it)
         return np.fmax.reduce(np.fmin(a, b), axis=1), np.fmin.reduce(np.fmax(a, b), axis=1)
+
+
+@dataclass
+class Packed:
+    """The evaluated samples of n_rays rays, ray-major and in order along each ray: ray r owns
+    entries ray_start[r] .. ray_start[r + 1] − 1. rgb [k, 3], sigma [k] raw (float32); sample
+    [k] (int32): each one's index into the shared depths [N]; ray_start [n_rays + 1] (int64)."""
+
+    rgb: np.ndarray
+    sigma: np.ndarray
+    sample: np.ndarray
+    ray_start: np.ndarray
+
+    @classmethod
+    def of(cls, n_rays: int, ray, sample, rgb, sigma) -> "Packed":
+        """From per-sample ray indices (ray-major, non-decreasing)."""
+        ray_start = np.zeros(n_rays + 1, np.int64)
+        np.cumsum(np.bincount(ray, minlength=n_rays), out=ray_start[1:])
+        return cls(np.asarray(rgb, np.float32).reshape(-1, 3),
+                   np.asarray(sigma, np.float32).reshape(-1), np.asarray(sample, np.int32),
+                   ray_start)
+
+    def dense(self, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rgb [n_rays·N, 3], sigma [n_rays·N]): zeros where a sample was not evaluated."""
+        n_rays = len(self.ray_start) - 1
+        ray = np.repeat(np.arange(n_rays), np.diff(self.ray_start))
+        flat = ray * n_samples + self.sample
+        rgb = np.zeros((n_rays * n_samples, 3), np.float32)
+        sigma = np.zeros(n_rays * n_samples, np.float32)
+        rgb[flat], sigma[flat] = self.rgb, self.sigma
+        return rgb, sigma
 
 
 class SkippingInfer:
@@ -65,12 +99,19 @@ class SkippingInfer:
         mask = (self._occupied(points) if self.occupancy is not None
                 else np.ones(points.shape[:2], dtype=bool))
         ray, sample = np.nonzero(mask)  # ray-major, as _march expects
-        return self._march(points.shape[0], ray, sample, points[ray, sample],
-                           lambda part: directions[ray[part], sample[part]])
+        packed = self._march(points.shape[0], ray, sample, points[ray, sample],
+                             lambda part: directions[ray[part], sample[part]])
+        return packed.dense(N)
 
     def infer_rays(self, origins: np.ndarray, directions: np.ndarray, times=None):
         """The same as `self(sample_points(origins, directions, depths), ...)`, for whole rays:
-        origins, directions [n_rays, 3] -> rgb [n_rays·N, 3], sigma [n_rays·N].
+        origins, directions [n_rays, 3] -> rgb [n_rays·N, 3], sigma [n_rays·N]
+        (`infer_packed` scattered into the dense layout)."""
+        return self.infer_packed(origins, directions, times).dense(self.n_samples)
+
+    def infer_packed(self, origins: np.ndarray, directions: np.ndarray, times=None) -> Packed:
+        """The evaluated samples of whole rays: origins, directions [n_rays, 3] -> Packed
+        (`evaluate(prepare(...))`).
 
         A frame never builds the dense [n_rays, N, 3] points and per-sample directions of which
         only a few percent reach the network; the points it does build are the same float32
@@ -78,12 +119,15 @@ class SkippingInfer:
         times.inference (building the occupied samples is part of skipping them).
         """
         start = time.perf_counter()
-        rgb, sigma = self._infer_rays(origins, directions)
+        packed = self.evaluate(self.prepare(origins, directions))
         if times is not None:
             times.inference += time.perf_counter() - start
-        return rgb, sigma
+        return packed
 
-    def _infer_rays(self, origins, directions):
+    def prepare(self, origins, directions) -> tuple:
+        """The numpy half of `infer_packed`: the candidate samples of the rays (those in
+        occupied cells, or all), for `evaluate`. Touches nothing `evaluate` changes, so the
+        pipeline builds the next block's while the network runs on this one's."""
         N = self.n_samples
         origins = np.asarray(origins, np.float32).reshape(-1, 3)
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
@@ -93,38 +137,46 @@ class SkippingInfer:
         else:
             ray, sample = np.divmod(np.arange(n_rays * N), N)
             points = self._points(origins, directions, ray, sample)
+        return n_rays, ray, sample, points, directions
+
+    def evaluate(self, prepared: tuple) -> Packed:
+        """The network half of `infer_packed` on what `prepare` returned."""
+        n_rays, ray, sample, points, directions = prepared
         return self._march(n_rays, ray, sample, points, lambda part: directions[ray[part]])
 
-    def _march(self, n_rays, ray, sample, points, directions_of):
+    def _march(self, n_rays, ray, sample, points, directions_of) -> Packed:
         """Evaluate the listed samples (ray, sample, points [k, 3]; ray-major order) and
-        scatter them into dense rgb [n_rays·N, 3], sigma [n_rays·N]. directions_of(indices
-        into the list) -> their directions [m, 3].
+        return those evaluated, packed. directions_of(indices into the list) -> their
+        directions [m, 3].
 
         With early_stop: front to back, one slab of samples at a time (the samples of slab k
         have sample index in [k·slab, (k+1)·slab); a stable sort groups them, ray order
         kept), dropping the rays whose transmittance fell below early_stop."""
         N = self.n_samples
-        rgb = np.zeros((n_rays, N, 3), np.float32)
-        sigma = np.zeros((n_rays, N), np.float32)
         self.evaluated = 0
         if self.early_stop is None:  # all of them (a slice: no copy)
-            self._evaluate_samples(slice(None), ray, sample, points, directions_of, rgb, sigma)
-            return rgb.reshape(-1, 3), sigma.reshape(-1)
+            rgb, sigma = self._evaluate_samples(slice(None), points, directions_of)
+            return Packed.of(n_rays, ray, sample, rgb, sigma)
+        rgb = np.zeros((ray.size, 3), np.float32)  # per listed sample, in list order
+        sigma = np.zeros(ray.size, np.float32)
+        done = np.zeros(ray.size, bool)
         slab_of = sample // self.slab
         order = np.argsort(slab_of, kind="stable")
         bounds = np.searchsorted(slab_of[order], np.arange(-(-N // self.slab) + 1))
         alive = np.ones(n_rays, dtype=bool)
         optical = np.zeros(n_rays, np.float64)
-        for k, start in enumerate(range(0, N, self.slab)):
-            stop = min(start + self.slab, N)
+        for k in range(len(bounds) - 1):
             part = order[bounds[k]:bounds[k + 1]]
             part = part[alive[ray[part]]]
-            self._evaluate_samples(part, ray, sample, points, directions_of, rgb, sigma)
-            optical += (np.maximum(sigma[:, start:stop], 0) * self.deltas[start:stop]).sum(-1)
+            if part.size:
+                rgb[part], sigma[part] = self._evaluate_samples(part, points, directions_of)
+                done[part] = True
+                tau = np.maximum(sigma[part], 0) * self.deltas[sample[part]]
+                optical += np.bincount(ray[part], weights=tau, minlength=n_rays)
             alive &= np.exp(-optical) >= self.early_stop
             if not alive.any():
                 break
-        return rgb.reshape(-1, 3), sigma.reshape(-1)
+        return Packed.of(n_rays, ray[done], sample[done], rgb[done], sigma[done])
 
     def _points(self, origins, directions, ray, sample):
         return self.depths[sample, None] * directions[ray] + origins[ray]  # sample_points' o + t·d
@@ -157,15 +209,15 @@ class SkippingInfer:
         points = np.stack([c[occupied] for c in columns], axis=1)
         return ray[occupied], sample[occupied], points
 
-    def _evaluate_samples(self, part, ray, sample, points, directions_of, rgb_out, sigma_out):
-        """Run the network on the listed samples `part` (indices or a slice of the list)."""
-        flat = ray[part] * self.n_samples + sample[part]  # cheaper than 2-D fancy indexing
-        if flat.size == 0:
-            return
-        rgb, sigma = self.base_infer(np.ascontiguousarray(points[part]), directions_of(part))
-        rgb_out.reshape(-1, 3)[flat] = rgb
-        sigma_out.reshape(-1)[flat] = np.asarray(sigma).reshape(-1)
-        self.evaluated += int(flat.size)
+    def _evaluate_samples(self, part, points, directions_of):
+        """The network's (rgb [m, 3], sigma [m]) on the listed samples `part` (indices or a
+        slice of the list)."""
+        chosen = np.ascontiguousarray(points[part])
+        if chosen.shape[0] == 0:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        rgb, sigma = self.base_infer(chosen, directions_of(part))
+        self.evaluated += int(chosen.shape[0])
+        return rgb, np.asarray(sigma).reshape(-1)
 
     def _occupied(self, points: np.ndarray) -> np.ndarray:
         """bool [n_rays, N]: `occupancy.occupied` of each sample, computed only for the samples

@@ -318,3 +318,52 @@ def test_display_modes_and_orientation(gl_ctx, display):
     finally:
         color_texture.release()
         depth_texture.release()
+
+
+def pack(rgb, sigma, keep):
+    """The packed form of dense [n_rays, N] inputs keeping the samples where keep is true, with
+    σ = 0 (and colour 0) put in the dense ones where it is not: (dense inputs, packed inputs)."""
+    ray, sample = np.nonzero(keep)
+    ray_start = np.zeros(sigma.shape[0] + 1, np.int64)
+    np.cumsum(keep.sum(axis=1), out=ray_start[1:])
+    dense_rgb, dense_sigma = rgb * keep[..., None], np.where(keep, sigma, 0.0).astype(np.float32)
+    return (dense_rgb, dense_sigma), (rgb[ray, sample], sigma[ray, sample], sample, ray_start)
+
+
+def test_packed_samples_composite_exactly_as_the_dense_ones(compositor, monkeypatch):
+    # bit for bit: a left-out sample has σ = 0, so α = 0 and it adds exactly nothing
+    rgb, sigma, depths = random_inputs(700, 24, seed=21, per_ray_depths=False)
+    keep = np.random.default_rng(22).random(sigma.shape) < 0.4
+    keep[:50] = False  # rays with nothing evaluated
+    keep[50:60] = True  # and with everything
+    keep[60:70, -1] = True  # the last sample (δ = LAST_DELTA) of some
+    (dense_rgb, dense_sigma), packed = pack(rgb, sigma, keep)
+    want = compositor.composite(dense_rgb, dense_sigma, depths)
+    got = compositor.composite_packed(*packed, depths)
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    assert_matches_reference(got, dense_rgb, dense_sigma, depths)
+    # split over batches (a small storage-block limit) and into textures: the same pixels
+    monkeypatch.setattr(compositor, "max_block_bytes", 1000 * 3 * 4)  # 1000 samples a batch
+    for g, w in zip(compositor.composite_packed(*packed, depths), want):
+        np.testing.assert_array_equal(g, w)
+    color_texture, depth_texture = make_textures(compositor.ctx, 35, 20)
+    compositor.composite_packed(*packed, depths, textures=(color_texture, depth_texture))
+    color = np.frombuffer(color_texture.read(), np.float32).reshape(-1, 4)
+    np.testing.assert_array_equal(color[:, :3], want[0])
+    np.testing.assert_array_equal(color[:, 3], want[2])
+    np.testing.assert_array_equal(np.frombuffer(depth_texture.read(), np.float32), want[1])
+
+
+def test_packed_samples_are_checked(compositor):
+    rgb, sigma, depths = random_inputs(10, 8, seed=23, per_ray_depths=False)
+    _, (p_rgb, p_sigma, sample, ray_start) = pack(rgb, sigma, np.ones(sigma.shape, bool))
+    with pytest.raises(ValueError, match="ray_start"):
+        compositor.composite_packed(p_rgb, p_sigma, sample, ray_start[:-1], depths)
+    with pytest.raises(ValueError, match="below N"):
+        compositor.composite_packed(p_rgb, p_sigma, sample + 1, ray_start, depths)
+    with pytest.raises(ValueError, match="disagree"):
+        compositor.composite_packed(p_rgb[:-1], p_sigma, sample, ray_start, depths)
+    image, depth, opacity = compositor.composite_packed(
+        np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(1), depths)
+    assert image.shape == (0, 3) and depth.shape == opacity.shape == (0,)

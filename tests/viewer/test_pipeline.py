@@ -15,9 +15,10 @@ from train.rendering import one_forward_pass
 from viewer.camera import OrbitCamera
 from export.format.conventions import scale_intrinsics, view_intrinsics
 from export.format.runtime import open_model
+from export.format.occupancy import OccupancyGrid
 from viewer.pipeline import (WINDOW_EARLY_STOP, DenseInfer, Frame, RenderSettings, ScenePipeline,
-                             StageTimes, depth_image, orbit_camera, render_frame, to_uint8,
-                             up_vector)
+                             StageTimes, depth_image, onnx_infer, orbit_camera, render_frame,
+                             session_threads, to_uint8, up_vector)
 from viewer.rays import get_rays, sample_points
 from viewer.skipping import SkippingInfer
 
@@ -243,3 +244,39 @@ def test_for_model_builds_the_ray_infer_from_the_settings(analytic_models, compo
     # what an early stop leaves out is at most T < early_stop of a ray's colour and opacity
     np.testing.assert_allclose(got.rgb, want.rgb, atol=0.5, rtol=0)
     np.testing.assert_allclose(got.opacity, want.opacity, atol=0.5, rtol=0)
+
+
+def test_skipping_blocks_are_packed_and_composite_to_the_dense_frame(compositor):
+    # a grid whose box holds the whole ball, every cell occupied: the same samples with σ > 0
+    # as the dense path; packed blocks carry only the samples inside the box, and the frame
+    # is the dense one bit for bit
+    meta = metadata()
+    grid = OccupancyGrid(np.ones((4, 4, 4), bool), CENTRE, RADIUS + 0.1)
+    packed = ScenePipeline(meta, numpy_field, occupancy=grid, block_samples=3000)
+    dense = ScenePipeline(meta, numpy_field, block_samples=3000)
+    pose = np.asarray(meta["poses"][1])
+    blocks = list(packed.blocks(pose, 20, 16))
+    assert all(b.packed and b.rgb.shape == (b.n_evaluated, 3) for b in blocks)
+    assert sum(b.n_rays for b in blocks) == 20 * 16
+    want, got = (render_frame(p, compositor, pose, 20, 16) for p in (dense, packed))
+    for name in ("rgb", "depth", "opacity"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    assert want.evaluated_per_pixel == 48
+    assert 0 < got.evaluated_per_pixel < 0.8 * 48  # only the box's stretch of each ray
+
+
+def test_onnx_infer_side_by_side_calls_give_the_single_call_result(analytic_models):
+    one_thread = open_model(analytic_models["scene"], threads=1)
+    assert session_threads(one_thread) == 1
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-1, 1, (1001, 3)).astype(np.float32)
+    directions = rng.normal(size=(1001, 3)).astype(np.float32)
+    want = onnx_infer(one_thread, chunk=300, workers=1)(points, directions)
+    for workers, chunk in ((2, 300), (3, 10**6), (2, 1)):  # more parts than chunks, and fewer
+        got = onnx_infer(one_thread, chunk=chunk, workers=workers)(points, directions)
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g, w)
+    empty = onnx_infer(one_thread, workers=2)(points[:0], directions[:0])
+    assert empty[0].shape == (0, 3) and empty[1].shape == (0,)
+    with pytest.raises(ValueError, match="workers"):
+        onnx_infer(one_thread, workers=0)

@@ -18,3 +18,12 @@ def test_progressive_sizes_follow_scale_and_throughput():
     for _ in range(20):
         policy.coarser()
     assert policy.full_size((200, 100)) == (6, 3)  # 1/32 at the least
+
+
+def test_full_size_follows_the_window_and_moving_frames_shrink_to_a_sixteenth():
+    policy = Progressive()  # the window's default: scale 1, the window's own size
+    assert policy.full_size((800, 600)) == (800, 600)
+    policy.measured(pixels=1000, seconds=1.0)  # very slow: 80 px per moving frame
+    assert policy.interactive_size((800, 600)) == (50, 38)  # 1/16 per side at the least
+    policy.coarser()
+    assert policy.full_size((800, 600)) == (566, 424)  # half the pixels
