@@ -2,7 +2,7 @@
 masks, and Chamfer distance against depth-derived point clouds.
 
     python bench/bench_mesh.py lego.onnx --data ../shared/data/lego_blender_200 \\
-        [--resolution 256] [--thresholds auto,20,100] [--out lego.ply] [--preview lego.png]
+        [--resolution 256] [--thresholds auto,ln2,20,100] [--out lego.ply] [--preview lego.png]
     python bench/bench_mesh.py demo_out/model.onnx --data procedural     # the built-in scene
 
 Mesh: `export.mesh` as the CLI runs it (σ grid through onnxruntime skipping the occupancy
@@ -43,6 +43,7 @@ from scipy.spatial import cKDTree  # noqa: E402  (scikit-image's dependency)
 
 from bench.common import machine, table  # noqa: E402
 from export import mesh  # noqa: E402
+from export.cli import calibrate_on_training_views  # noqa: E402
 from export.format.errors import UserError  # noqa: E402
 from export.format.occupancy import OccupancyGrid  # noqa: E402
 from export.format.runtime import open_model  # noqa: E402
@@ -188,16 +189,28 @@ def chamfer(a: np.ndarray, b: np.ndarray, limit: int = 300_000) -> float:
     return 0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
 
 
-def parse_thresholds(text: str) -> list[float | None]:
-    return [None if v.strip() == "auto" else float(v) for v in text.split(",")]
+def parse_thresholds(text: str) -> list[str | float]:
+    """"auto" (nerf-export's default: calibrated), "ln2" (mesh.default_threshold) or σ."""
+    return [v.strip() if v.strip() in ("auto", "ln2") else float(v) for v in text.split(",")]
 
 
-def timed_mesh(model, box, resolution: int, occupancy, threshold: float, min_component: int):
-    """(σ grid, the coloured mesh, its floaters dropped, one line of stage timings): what
-    `nerf-export --mesh` does, stage by stage."""
+def timed_mesh(model, box, resolution: int, occupancy, threshold: str | float,
+               min_component: int):
+    """(σ grid, the coloured mesh, its floaters dropped, one line of stage timings, the
+    threshold used): what `nerf-export --mesh` does, stage by stage."""
     start = time.perf_counter()
     grid = mesh.evaluate_sigma(model.run, box, resolution, occupancy)
     grid_s = time.perf_counter() - start
+    calibrate_s = 0.0
+    if threshold == "auto":
+        start = time.perf_counter()
+        calibration = calibrate_on_training_views(model, grid)
+        threshold, calibrate_s = calibration.threshold, time.perf_counter() - start
+        print(f"- auto threshold σ = {threshold:.4g}: IoU {calibration.iou:.4f} against the "
+              f"model's own silhouettes of {mesh.CALIBRATION_VIEWS} training views, "
+              f"{calibrate_s:.1f} s")
+    elif threshold == "ln2":
+        threshold = mesh.default_threshold(model.metadata)
     start = time.perf_counter()
     vertices, faces, normals, dropped = mesh.extract_surface(grid, threshold, min_component)
     surface_s = time.perf_counter() - start
@@ -205,11 +218,12 @@ def timed_mesh(model, box, resolution: int, occupancy, threshold: float, min_com
     result = mesh.Mesh(vertices, faces, normals, mesh.vertex_colors(model.run, vertices, normals))
     color_s = time.perf_counter() - start
     line = (f"- mesh at {'×'.join(map(str, grid.shape))} (resolution {resolution}), threshold "
-            f"σ = {threshold:.4g}: σ grid {grid_s:.1f} s ({grid.evaluated:,} points), surface "
-            f"{surface_s:.1f} s, colours {color_s:.1f} s, total "
-            f"{grid_s + surface_s + color_s:.1f} s; {len(vertices):,} vertices, {len(faces):,} "
-            f"faces; σ on the grid from {grid.sigma.min():.3g} to {grid.sigma.max():.3g}")
-    return grid, result, dropped, line
+            f"σ = {threshold:.4g}: σ grid {grid_s:.1f} s ({grid.evaluated:,} points), threshold "
+            f"{calibrate_s:.1f} s, surface {surface_s:.1f} s, colours {color_s:.1f} s, total "
+            f"{grid_s + calibrate_s + surface_s + color_s:.1f} s; {len(vertices):,} vertices, "
+            f"{len(faces):,} faces; σ on the grid from {grid.sigma.min():.3g} to "
+            f"{grid.sigma.max():.3g}")
+    return grid, result, dropped, line, threshold
 
 
 def score(rasteriser: MeshRasteriser, surface: mesh.Mesh, poses, K, masks, clouds,
@@ -240,8 +254,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="nerf_synthetic folder with transforms_test.json and test/*.png "
                              "(RGBA), or 'procedural'; none: timing only")
     parser.add_argument("--resolution", type=int, default=mesh.DEFAULT_RESOLUTION)
-    parser.add_argument("--thresholds", type=parse_thresholds, default=[None],
-                        help="comma-separated σ levels, 'auto' = the CLI's default")
+    parser.add_argument("--thresholds", type=parse_thresholds, default=["auto"],
+                        help="comma-separated σ levels; 'auto' = the CLI's default (calibrated "
+                             "on the model's own silhouettes), 'ln2' = ln 2/δ")
     parser.add_argument("--min-component", type=int, default=None)
     parser.add_argument("--views", type=int, default=None,
                         help="held-out views used (default: all 50 of a folder, 8 procedural)")
@@ -257,13 +272,13 @@ def main(argv: list[str] | None = None) -> int:
     box = mesh.scene_box(metadata, occupancy, str(args.model))
     min_component = (mesh.default_min_component(args.resolution) if args.min_component is None
                      else args.min_component)
-    thresholds = [t or mesh.default_threshold(metadata) for t in args.thresholds]
+    thresholds = list(args.thresholds)
     print(f"- machine: {machine()}")
     print(f"- model: {args.model} (kind {metadata['kind']}, occupancy grid "
           f"{'none' if occupancy is None else f'{occupancy.fraction:.1%} occupied'})")
     try:
-        grid, first, dropped, line = timed_mesh(model, box, args.resolution, occupancy,
-                                                thresholds[0], min_component)
+        grid, first, dropped, line, thresholds[0] = timed_mesh(
+            model, box, args.resolution, occupancy, thresholds[0], min_component)
     except UserError as error:
         print(f"bench_mesh: error: {error}", file=sys.stderr)
         return 2
@@ -282,8 +297,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"- held-out views: {len(poses)} at {W}×{H} from {args.data}; model depth cloud "
           f"{len(clouds[0]):,} points" + ("" if truth is None else
                                           f", traced depth {len(truth):,} points"))
-    surfaces = [(f"{thresholds[0]:.4g}", first, dropped)]
+    surfaces = [(f"{thresholds[0]:.4g}" + (" (auto)" if args.thresholds[0] == "auto" else ""),
+                 first, dropped)]
     for threshold in thresholds[1:]:
+        if threshold == "auto":
+            threshold = calibrate_on_training_views(model, grid).threshold
+        elif threshold == "ln2":
+            threshold = mesh.default_threshold(metadata)
         try:
             vertices, faces, normals, dropped = mesh.extract_surface(grid, threshold,
                                                                      min_component)

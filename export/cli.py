@@ -20,7 +20,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from export import mesh
-from export.format.conventions import to_data_frame
+from export.format.conventions import to_data_frame, view_intrinsics
 from export.format.cli import (OneLineArgumentParser, int_at_least, non_negative_int,
                                positive_float, positive_int)
 from export.format.errors import UserError, check_writable, cli_entry
@@ -30,10 +30,14 @@ from viewer.headless import HeadlessRenderer
 from viewer.rays import get_rays
 
 EXIT_PARITY = 1
+TRAIN_EXTRA = ("torch", "onnx", "onnxscript")
+"""What exporting a checkpoint imports from the [train] extra (pyproject.toml): without one of
+them the export is one line saying what to install, exit 2."""
 
 
 def build_parser() -> OneLineArgumentParser:
-    # one add_argument per option (export, --check, --mesh, --points): a list, read in one place
+    """nerf-export's options: exporting and --check here, --mesh and --points in
+    `_add_geometry_arguments`."""
     parser = OneLineArgumentParser(
         prog="nerf-export",
         description="Export a nerf-onnx checkpoint to a self-contained ONNX file (weights "
@@ -62,6 +66,12 @@ def build_parser() -> OneLineArgumentParser:
                         help="onnxruntime provider for --check, --mesh and --points: cpu "
                              "(default), cuda, ... (falls back to cpu with a warning if "
                              "unavailable)")
+    _add_geometry_arguments(parser)
+    return parser
+
+
+def _add_geometry_arguments(parser: OneLineArgumentParser) -> None:
+    """--mesh, --points and their options: a group of their own in --help."""
     geometry = parser.add_argument_group(
         "geometry", "Vertices and points are in the model's world frame, the frame of the data "
                     "file it was trained on (a Blender folder is loaded scaled by 1/3, see "
@@ -73,13 +83,16 @@ def build_parser() -> OneLineArgumentParser:
                                "the inward normal; binary PLY or OBJ, by the suffix")
     geometry.add_argument("--resolution", type=int_at_least(2), default=mesh.DEFAULT_RESOLUTION,
                           help="grid points along the box's longest side (cubic cells)")
-    geometry.add_argument("--threshold", type=positive_float, default=None, metavar="SIGMA",
-                          help="iso-level of the density σ (per world unit). Default: ln 2 / δ, "
-                               "δ = (far − near)/n_samples, the σ at which one of the model's "
-                               "own sample steps is half opaque (the surface its renders stop "
-                               "at; printed). Higher: a thinner, crisper surface, holes where "
-                               "the model is faint; lower: a fatter one that picks up fog. The "
-                               "σ range found is printed, bench/bench_mesh.py sweeps it against "
+    geometry.add_argument("--threshold", type=_threshold, default="auto",
+                          metavar="auto|SIGMA",
+                          help="iso-level of the density σ (per world unit). Default auto: "
+                               "calibrated on the model, the σ whose surface's silhouette best "
+                               f"matches the model's own renders (opacity > "
+                               f"{mesh.SURFACE_OPACITY}) of {mesh.CALIBRATION_VIEWS} training "
+                               f"views at ≤ {mesh.CALIBRATION_WIDTH} px (printed, with that "
+                               "IoU). Higher: a thinner, crisper surface, holes where the model "
+                               "is faint; lower: a fatter one that picks up fog. The σ range "
+                               "found is printed; bench/bench_mesh.py sweeps it against "
                                "held-out silhouettes")
     geometry.add_argument("--box", type=mesh.parse_box, default=None,
                           metavar="auto|x0,y0,z0,x1,y1,z1",
@@ -98,7 +111,6 @@ def build_parser() -> OneLineArgumentParser:
     geometry.add_argument("--per-view", type=positive_int, default=None, metavar="N",
                           help="at most N points per view, drawn at random (seed 0) from its "
                                "rays that hit (default: all of them)")
-    return parser
 
 
 @cli_entry
@@ -106,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     geometry = args.mesh is not None or args.points is not None
     if args.mesh is not None:
+        mesh.require_scikit_image()
         _check_output(args.mesh, mesh.MESH_SUFFIXES, "--mesh")
     if args.points is not None:
         _check_output(args.points, (".ply",), "--points")
@@ -136,8 +149,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def _export(args, output: Path, quiet: bool) -> int:
     # torch is imported here, not at module level: it costs ~2 s, and `nerf-export --help`
-    # (and a bad argument, and --mesh on an .onnx) should answer at once
-    from export import onnx_export, parity
+    # (and a bad argument, and --mesh on an .onnx) should answer at once; and the viewer's
+    # plain install, which has no torch, still runs --help, --mesh and --points on an .onnx
+    try:
+        from export import onnx_export, parity
+    except ModuleNotFoundError as error:
+        if error.name not in TRAIN_EXTRA:
+            raise
+        raise UserError(f"{error.name} is not installed: exporting a checkpoint needs the "
+                        'training extra, pip install "nerf-onnx[train]" (in a clone: pip '
+                        'install ".[train]")') from None
 
     start = time.perf_counter()
     onnx_export.export_checkpoint(args.checkpoint, output, args.opset)
@@ -178,7 +199,6 @@ def _write_mesh(args, model, source: str) -> None:
     frame = model.metadata["data_from_world"]
     box = (mesh.box_from_data_frame(args.box, frame) if args.box
            else mesh.scene_box(model.metadata, occupancy, source))
-    threshold = args.threshold or mesh.default_threshold(model.metadata)
     min_component = (mesh.default_min_component(args.resolution) if args.min_component is None
                      else args.min_component)
 
@@ -203,13 +223,45 @@ def _write_mesh(args, model, source: str) -> None:
     print(f"σ on {'×'.join(map(str, grid.shape))} points over box {box}: {grid.evaluated:,} "
           f"evaluated{skipped} in {seconds:.1f} s, σ from {grid.sigma.min():.3g} to "
           f"{grid.sigma.max():.3g}")
-    auto = " (default ln 2/δ)" if args.threshold is None else ""
+    threshold, auto = args.threshold, ""
+    if threshold is None:
+        calibration = calibrate_on_training_views(model, grid)
+        threshold = calibration.threshold
+        auto = (f" (auto: its surface covers the model's own silhouettes of "
+                f"{mesh.CALIBRATION_VIEWS} training views with IoU {calibration.iou:.3f})")
     result, dropped = mesh.extract_mesh(infer, grid, threshold, min_component, args.chunk)
     mesh.write_mesh(args.mesh, mesh.in_data_frame(result, frame))
     size_mb = args.mesh.stat().st_size / 1e6
     print(f"threshold σ = {threshold:.4g}{auto}: {len(result.vertices):,} vertices, "
           f"{len(result.faces):,} faces, {dropped} floater(s) under {min_component} points "
           f"dropped -> {args.mesh} ({size_mb:.1f} MB) in {time.perf_counter() - start:.1f} s")
+
+
+def _threshold(text: str) -> float | None:
+    """argparse type for --threshold: "auto" (None: calibrated) or a positive σ."""
+    return None if text.strip().lower() == "auto" else positive_float(text)
+
+
+def calibrate_on_training_views(model, grid: mesh.SigmaGrid) -> mesh.Calibration:
+    """`mesh.calibrate_threshold` against the model's own silhouettes (opacity >
+    SURFACE_OPACITY) of CALIBRATION_VIEWS evenly spread training views, rendered headless at
+    most CALIBRATION_WIDTH wide."""
+    metadata = model.metadata
+    H, W = int(metadata["height"]), int(metadata["width"])
+    w = min(W, mesh.CALIBRATION_WIDTH)
+    h = max(1, round(H * w / W))
+    K = view_intrinsics(np.asarray(metadata["intrinsics"], np.float64), (H, W), (h, w))
+    poses = np.asarray(metadata["poses"], np.float64)
+    views = np.unique(np.linspace(0, len(poses) - 1, mesh.CALIBRATION_VIEWS).round().astype(int))
+    ray_sigma, silhouette = [], []
+    with HeadlessRenderer(model) as renderer:
+        for pose in poses[views]:
+            frame = renderer.render(pose, h, w, K)
+            origins, directions = get_rays(h, w, K, pose)
+            ray_sigma.append(mesh.ray_max_sigma(grid, origins, directions,
+                                                float(metadata["near"]), float(metadata["far"])))
+            silhouette.append(frame.opacity.reshape(-1) > mesh.SURFACE_OPACITY)
+    return mesh.calibrate_threshold(np.concatenate(ray_sigma), np.concatenate(silhouette))
 
 
 def _write_points(args, model) -> None:

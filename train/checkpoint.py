@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from export.format.errors import UserError, atomic_path
-from export.format.metadata import producer
+from export.format.metadata import build_metadata, producer
 from train.fast import FastConfig, FastField
 from train.models import ImageMLP, ImageMLPConfig, NerfConfig, NerfMLP
 
@@ -84,7 +84,24 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     if payload["kind"] not in MODEL_KINDS:
         known = ", ".join(sorted(MODEL_KINDS))
         raise UserError(f"{path}: unknown model kind {payload['kind']!r} (known: {known})")
+    version = payload.get("format", CHECKPOINT_FORMAT)
+    if isinstance(version, bool) or not isinstance(version, int) or version > CHECKPOINT_FORMAT:
+        raise UserError(f"{path}: checkpoint format {version!r} is not supported by this "
+                        f"nerf-onnx (it reads format {CHECKPOINT_FORMAT}; a newer version "
+                        f"wrote the file?)")
+    if not isinstance(payload.get("render_config", {}), dict):
+        raise UserError(f"{path}: 'render_config' must be a dict")
     return payload
+
+
+def scene_render_config(payload: dict, path: str | os.PathLike) -> dict:
+    """A scene checkpoint's render_config (near, far, n_samples, height, width, intrinsics,
+    poses, ...), checked as the exporter checks it (`metadata.build_metadata`), so the torch
+    renderers fail on a missing or malformed key with the one line the viewer would print."""
+    render_config = payload.get("render_config") or {}
+    metadata = build_metadata(payload["kind"], payload.get("model_config") or {}, render_config,
+                              source=str(path))
+    return {**render_config, "n_samples": metadata["n_samples"]}
 
 
 def build_model(payload: dict, path: str | os.PathLike = "checkpoint") -> torch.nn.Module:

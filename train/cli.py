@@ -21,19 +21,39 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from export.format.cli import (OneLineArgumentParser, int_list, non_negative_float,
                                non_negative_int, positive_float, positive_int)
-from export.format.errors import (UserError, check_memory, check_writable, cli_entry,
-                                 ensure_dir)
-from train import distributed
+from export.format.errors import (UserError, check_folder_writable, check_memory,
+                                 check_writable, cli_entry, ensure_dir)
 from train.data import load_scene, save_course_npz, split_views
 from train.images import load_image
 from train.io import write_json
-from train.checkpoint import MODEL_KINDS, load_checkpoint
-from train.presets import PRESETS, ScenePreset, get_preset
 from train.procedural import make_procedural_scene
+
+TRAIN_EXTRA = ("torch", "matplotlib", "skimage")
+"""The [train] extra's modules (pyproject.toml) that the commands import. The plain install
+(the viewer) has none of them: without one, every command (and --help, whose --preset choices
+live in torch modules) is one line saying what to install, exit 2, not a traceback."""
+
+try:  # torch, through the presets' model configs too; main() names it when it is missing
+    import torch
+
+    from train import distributed
+    from train.checkpoint import MODEL_KINDS, load_checkpoint
+    from train.perf import PRECISIONS, resolve_precision
+    from train.presets import PRESETS, ScenePreset, get_preset
+except ModuleNotFoundError as error:
+    if error.name not in TRAIN_EXTRA:
+        raise
+    _MISSING = error.name
+else:
+    _MISSING = None
+
+
+def needs_train_extra(module: str) -> UserError:
+    return UserError(f"{module} is not installed: nerf-train needs the training extra, "
+                     'pip install "nerf-onnx[train]" (in a clone: pip install ".[train]")')
 
 
 def _command(sub, name: str, run, help: str):
@@ -54,6 +74,12 @@ def _resolve_device(device: str) -> str:
     return device
 
 
+def _precision_note(precision: str, device: str) -> str:
+    """"fp32", "bf16", or "auto → fp32" naming what auto chose on this device."""
+    chosen = resolve_precision(precision, device)
+    return chosen if chosen == precision else f"{precision} → {chosen}"
+
+
 # ---------------------------------------------------------------------------- image
 
 MAX_FREQUENCIES = 20
@@ -66,15 +92,17 @@ def _add_image_parser(sub) -> None:
     p.add_argument("image", type=Path, help="target image (PNG, JPEG or any Pillow format)")
     p.add_argument("--frequencies", "-L", type=non_negative_int, default=6,
                    help="positional-encoding frequencies L (0 = no encoding)")
-    p.add_argument("--iterations", type=positive_int, default=10_000)
+    p.add_argument("--iterations", type=positive_int, default=10_000, help="training steps")
     p.add_argument("--lr", type=positive_float, default=5e-4, help="Adam learning rate")
     p.add_argument("--filter-size", type=positive_int, default=128,
                    help="width of the two hidden layers")
-    p.add_argument("--seed", type=int, default=5670)
+    p.add_argument("--seed", type=int, default=5670,
+                   help="random seed of the initial weights")
     p.add_argument("--max-side", type=positive_int, default=None,
                    help="downscale (box filter) so the longer side is N pixels")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="bf16",
-                   help="training matmul precision (bf16 autocast uses AMX; PSNR is fp32)")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="training matmul precision; auto: bf16 autocast where the CPU has "
+                        "AMX/AVX512-BF16 (or on a bf16 GPU), else fp32 (PSNR is always fp32)")
     p.add_argument("--out", type=Path, default=Path("runs/image"), help="output folder")
     p.add_argument("--device", default="cpu", help="cpu, cuda[:N] or auto")
     p.add_argument("--compare", type=int_list, default=None, metavar="L,L,...",
@@ -100,7 +128,7 @@ def _run_image(args) -> int:
     out = ensure_dir(args.out)
     H, W = target.shape[:2]
     print(f"{args.image}: {W}×{H} pixels, {args.iterations} iterations, "
-          f"L ∈ {levels}, {args.precision} on {device}")
+          f"L ∈ {levels}, {_precision_note(args.precision, device)} on {device}")
 
     results = {}
     for level in levels:
@@ -131,38 +159,60 @@ def _run_image(args) -> int:
 # ---------------------------------------------------------------------------- scene
 
 
+FROM_PRESET = " (default: from --preset)"
+"""Help suffix of the options that override a preset's field: their default is the preset's."""
+
+
 def _add_scene_parser(sub) -> None:
-    # one add_argument per option, long because `scene` has many: a list reads best in one place
     p = _command(sub, "scene", _run_scene, "train a NeRF on a scene (handout part 2)")
     p.add_argument("data", help="scene .npz, nerf_synthetic folder, transforms.json (or its "
                    "folder), or 'procedural'")
     p.add_argument("--preset", choices=sorted(PRESETS),
                    help="training recipe (default: course; with --resume: the checkpoint's); "
                         "options below override its fields")
-    p.add_argument("--iterations", type=positive_int)
-    p.add_argument("--lr", type=positive_float)
-    p.add_argument("--samples", type=positive_int, help="samples per ray")
-    p.add_argument("--near", type=non_negative_float)
-    p.add_argument("--far", type=positive_float)
+    _add_preset_arguments(p)
+    _add_scene_data_arguments(p)
+    _add_scene_run_arguments(p)
+
+
+def _add_preset_arguments(p) -> None:
+    """`scene`'s options that override a field of the preset (default None: the preset's)."""
+    p.add_argument("--iterations", type=positive_int, help="training steps" + FROM_PRESET)
+    p.add_argument("--lr", type=positive_float, help="Adam learning rate" + FROM_PRESET)
+    p.add_argument("--samples", type=positive_int, help="samples per ray" + FROM_PRESET)
+    p.add_argument("--near", type=non_negative_float,
+                   help="near bound of every ray (default: from --preset, else the scene's)")
+    p.add_argument("--far", type=positive_float,
+                   help="far bound of every ray (default: from --preset, else the scene's)")
     p.add_argument("--rays-per-batch", type=positive_int,
-                   help="random rays across all images per step (default: one whole image)")
-    p.add_argument("--eval-every", type=positive_int)
-    p.add_argument("--precision", choices=("fp32", "bf16"))
-    p.add_argument("--chunk", type=positive_int, help="samples per network call")
+                   help="random rays across all images per step (default: from --preset; "
+                        "course: one whole image)")
+    p.add_argument("--eval-every", type=positive_int,
+                   help="evaluate the held-out views every N iterations" + FROM_PRESET)
+    p.add_argument("--precision", choices=PRECISIONS,
+                   help="matmul precision (auto: bf16 where the hardware has it, else fp32)"
+                        + FROM_PRESET)
+    p.add_argument("--chunk", type=positive_int, help="samples per network call" + FROM_PRESET)
     p.add_argument("--width", type=positive_int,
-                   help="MLP width (course: 256; fast: its 64-wide density and colour MLPs)")
+                   help="MLP width (default: from --preset; course: 256; fast: its 64-wide "
+                        "density and colour MLPs)")
     p.add_argument("--background-opacity", type=non_negative_float, metavar="W",
                    help="fast preset: L1 weight on the opacity of background pixels' rays "
-                        "(0 = off)")
+                        "(0 = off)" + FROM_PRESET)
     p.add_argument("--pixel-jitter", action=argparse.BooleanOptionalAction, default=None,
                    help="fast preset: train on rays through random points of their pixels "
-                        "(off: it costs held-out PSNR, see BENCHMARKS.md)")
+                        "(off: it costs held-out PSNR, see BENCHMARKS.md)" + FROM_PRESET)
     p.add_argument("--tv-weight", type=non_negative_float, metavar="W",
                    help="fast preset: weight of the total-variation penalty on its feature "
-                        "grids (0 = off)")
-    p.add_argument("--seed", type=int)
+                        "grids (0 = off)" + FROM_PRESET)
+    p.add_argument("--seed", type=int, help="random seed of the initial weights and of the "
+                   "rays drawn" + FROM_PRESET)
     p.add_argument("--perturb", action=argparse.BooleanOptionalAction, default=None,
-                   help="jitter samples inside their bins while training")
+                   help="jitter samples inside their bins while training" + FROM_PRESET)
+
+
+def _add_scene_data_arguments(p) -> None:
+    """`scene`'s options on how the data is loaded and split."""
     p.add_argument("--holdout", type=int_list, metavar="I,J,...",
                    help="held-out test views (default: 5 spread views)")
     p.add_argument("--size", type=positive_int, help="load images at this width")
@@ -174,6 +224,10 @@ def _add_scene_parser(sub) -> None:
                    "has one, else all)")
     p.add_argument("--scale", type=positive_float,
                    help="scale camera translations (default: 1/3 for nerf_synthetic, else 1)")
+
+
+def _add_scene_run_arguments(p) -> None:
+    """`scene`'s options on the run: its budget, resuming, checkpoints, where and on what."""
     p.add_argument("--time-budget", type=positive_float, metavar="SECONDS",
                    help="stop after this much wall time in all (evaluation included; with "
                         "--resume it counts the earlier runs' seconds too)")
@@ -187,7 +241,8 @@ def _add_scene_parser(sub) -> None:
                    help="also write checkpoint.pt this often between evaluations (Ctrl-C and "
                         "SIGTERM write one too)")
     p.add_argument("--plot-poses", action="store_true", help="also write poses.png")
-    p.add_argument("--out", type=Path, default=Path("runs/scene"))
+    p.add_argument("--out", type=Path, default=Path("runs/scene"),
+                   help="run folder: checkpoint.pt, metrics.json, renders")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--nproc", type=positive_int, default=1,
@@ -226,13 +281,15 @@ def _run_scene(args) -> int:
         preset, holdout = _scene_preset(args), args.holdout
     preset.validate()
     check_split(scene, preset, holdout)  # --holdout, near/far: before writing anything
+    if device == "cpu":  # the host's memory (a GPU's is not checked)
+        _check_step_memory(scene, preset)
     main = world.is_main()
     out = ensure_dir(args.out) if main else args.out
     ranks = f" × {world.size} ranks" if world.distributed else ""
     if main:
         print(f"{scene.name}: {scene.n_views} views at {scene.W}×{scene.H}, preset "
               f"{preset.name}, {preset.iterations} iterations, {preset.n_samples} samples, "
-              f"{preset.precision} on {device}{ranks}")
+              f"{_precision_note(preset.precision, device)} on {device}{ranks}")
     try:
         result = train_scene(scene, preset, out_dir=out, holdout=holdout, device=device,
                              resume=checkpoint if args.resume else None,
@@ -267,6 +324,18 @@ def _check_run_folder(args) -> Path:
         raise UserError(f"--out {args.out} already holds a run ({checkpoint}): continue it with "
                         f"--resume, replace it with --overwrite, or choose another --out")
     return checkpoint
+
+
+def _check_step_memory(scene, preset) -> None:
+    """Refuse up front a training step that cannot fit (--samples 100000000 ended in torch's
+    allocation traceback): a step keeps every sample's hidden activations for the backward
+    pass, so its samples × one hidden layer and that layer's gradient (float32) is a lower
+    bound of its memory, and nothing that fits is refused."""
+    rays = preset.rays_per_batch or scene.H * scene.W
+    width = getattr(preset.model, "hidden", getattr(preset.model, "width", 1))
+    check_memory(rays * preset.n_samples * width * 8,
+                 f"--samples {preset.n_samples} on {rays} rays per step (--rays-per-batch, "
+                 f"--size) through a {width}-wide MLP")
 
 
 def _training_scene(args):
@@ -380,8 +449,8 @@ def _add_render_parser(sub) -> None:
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--poses", type=Path, required=True, help="course-format .npz (poses)")
     p.add_argument("--out", type=Path, required=True, help="output .npz")
-    p.add_argument("--chunk", type=positive_int, default=2**15)
-    p.add_argument("--device", default="auto")
+    p.add_argument("--chunk", type=positive_int, default=2**15, help="samples per network call")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -434,6 +503,8 @@ def _run_eval(args) -> int:
     data = Path(args.data)
     split = args.split or (default_split(data, "test") if data.exists()
                            and is_transforms_source(data) else ALL)
+    out = args.out or args.model.parent / f"eval_{split}"
+    check_folder_writable(out)  # before rendering every view, not after
     onnx = args.model.suffix == ".onnx"
     if onnx:
         render, metadata, close = onnx_renderer(args.model, args.chunk)
@@ -449,7 +520,6 @@ def _run_eval(args) -> int:
     finally:
         if close is not None:
             close()
-    out = args.out or args.model.parent / f"eval_{split}"
     metrics = write_outputs(result, out, model=args.model, split=split,
                             background=scene.background)
     print(f"{split}: PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']:.4f} over "
@@ -491,8 +561,8 @@ def _add_make_scene_parser(sub) -> None:
     p = _command(sub, "make-scene", _run_make_scene,
                  "write the built-in procedural scene as a course-format .npz")
     p.add_argument("out", type=Path)
-    p.add_argument("--size", type=positive_int, default=100)
-    p.add_argument("--views", type=positive_int, default=100)
+    p.add_argument("--size", type=positive_int, default=100, help="image width and height")
+    p.add_argument("--views", type=positive_int, default=100, help="camera views")
 
 
 def _run_make_scene(args) -> int:
@@ -511,12 +581,14 @@ def _run_make_scene(args) -> int:
 def _add_demo_parser(sub) -> None:
     p = _command(sub, "demo", _run_demo,
                  "train the fast preset on the procedural scene, export, and view it")
-    p.add_argument("--out", type=Path, default=Path("demo_out"))
+    p.add_argument("--out", type=Path, default=Path("demo_out"),
+                   help="folder for the run, the exported model and the turntable")
     p.add_argument("--seconds", type=positive_float, default=600.0,
                    help="training time cap (training stops earlier at --target-psnr)")
     p.add_argument("--target-psnr", type=positive_float, default=27.0, metavar="DB",
                    help="stop training once the held-out PSNR reaches this")
-    p.add_argument("--size", type=positive_int, default=100)
+    p.add_argument("--size", type=positive_int, default=100,
+                   help="procedural scene's image width and height")
     p.add_argument("--frames", type=positive_int, default=36,
                    help="turntable frames when there is no display")
     p.add_argument("--no-window", action="store_true", help="never open a window")
@@ -553,12 +625,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
+    if _MISSING is not None:
+        raise needs_train_extra(_MISSING)
     args = build_parser().parse_args(argv)
     args.argv = sys.argv[1:] if argv is None else list(argv)  # what `--nproc` relaunches
     try:
         return args.run(args)
     except ValueError as error:  # config validation: a one-line message naming the option
         raise UserError(str(error)) from None
+    except ModuleNotFoundError as error:  # a command's own imports: matplotlib, scikit-image
+        if error.name not in TRAIN_EXTRA:
+            raise
+        raise needs_train_extra(error.name) from None
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ import numpy as np
 from PIL import Image
 
 from export.format.conventions import GL_TO_CV, from_file_intrinsics, scale_intrinsics, scaling
-from export.format.errors import UserError
+from export.format.errors import UserError, check_memory
 from export.format.posefile import (check_images, check_poses, composite, read_npz, read_posed_npz,
                                     write_posed_npz)
 from train.images import read_image
@@ -53,6 +53,10 @@ BLENDER_SCALE = 1.0 / 3.0
 DEFAULT_HOLDOUT_COUNT = 5
 
 BACKGROUNDS = {"black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0)}
+
+BYTES_PER_LOADED_PIXEL = 48
+"""Peak bytes per pixel of the views a loader returns: float32 RGB + alpha (16 B), held twice
+while the views are stacked, plus the float64 box filter's or the ray tracer's temporaries."""
 
 
 def load_scene(
@@ -91,6 +95,8 @@ def load_scene(
         raise UserError(f"--split {split}: {path} has one set of views (splits belong to "
                         f"nerf_synthetic folders and transforms.json files)")
     if str(path_or_name) == PROCEDURAL_NAME and not path.exists():
+        if size is not None:
+            check_size_memory(PROCEDURAL_NAME, 100, size, size, size)  # its 100 views
         scene = make_procedural_scene(size=100 if size is None else int(size),
                                       background=background_rgb)
         return _rescaled(scene, scale)
@@ -146,6 +152,7 @@ def load_npz(
     if not near < far:
         raise UserError(f"{path}: near {near} must be less than far {far}")
     if size is not None and size != images.shape[2]:
+        check_size_memory(path, *images.shape[:3], size)
         images, intrinsics = resize_images(images, intrinsics, size)
     return Scene(images=images, poses=poses.astype(np.float32),
                  intrinsics=intrinsics.astype(np.float32), near=float(near), far=float(far),
@@ -214,6 +221,8 @@ def _load_views(data, size: int | None, background):
         # composite at full resolution first: averaging straight-alpha colour would bleed
         view = np.concatenate([composite(pixels, background), alpha], axis=-1)
         if size is not None and size != W:
+            if first is None:  # before any view is resized: all of them will be
+                check_size_memory(frame.source, len(data.frames), H, W, size)
             resized, K = resize_images(view[None], K, size)
             view = resized[0]
         if first is None:
@@ -277,6 +286,14 @@ def split_views(
     if train.size == 0:
         raise UserError(f"--holdout leaves no training views (all {n_views} are held out)")
     return train, test
+
+
+def check_size_memory(source, n_views: int, H: int, W: int, size: int) -> None:
+    """UserError naming `source` and --size, before loading, where `n_views` views of H×W
+    pixels resized to width `size` would not fit in the memory available."""
+    new_H = max(1, round(H * size / W))
+    check_memory(n_views * new_H * size * BYTES_PER_LOADED_PIXEL,
+                 f"{source}: --size {size} ({n_views} views at {size}×{new_H})")
 
 
 def resize_images(

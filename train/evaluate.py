@@ -17,6 +17,7 @@ Outputs (`write_outputs`): DIR/metrics.json, DIR/renders/<view>.png, and a table
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,8 +28,8 @@ from skimage.metrics import structural_similarity
 from tqdm.auto import tqdm
 
 from export.format.conventions import psnr
-from export.format.errors import UserError, ensure_dir
-from train.checkpoint import build_model, load_checkpoint
+from export.format.errors import UserError, atomic_folder
+from train.checkpoint import build_model, load_checkpoint, scene_render_config
 from train.images import save_image
 from train.io import write_json
 from train.render import render_view
@@ -108,7 +109,7 @@ def checkpoint_renderer(path, device: str = "cpu", chunk: int = 2**15
     payload = load_checkpoint(path)
     if payload["kind"] == "image":
         raise UserError(f"{path}: an image model has no views to evaluate")
-    config = payload["render_config"]
+    config = scene_render_config(payload, path)
     model = build_model(payload, path).to(device)
 
     def render(pose, K, H, W):
@@ -126,23 +127,37 @@ def file_name(view_name: str) -> str:
 
 def write_outputs(result: dict, out_dir, *, model, split: str, background) -> dict:
     """DIR/renders/<view>.png and DIR/metrics.json {psnr, ssim, per_view, split, size,
-    background, seconds, model}; prints the table. Returns what metrics.json holds."""
-    out_dir = ensure_dir(out_dir)
-    renders_dir = ensure_dir(Path(out_dir) / "renders")
+    background, seconds, model}; prints the table. Returns what metrics.json holds. The renders
+    appear together (`atomic_folder`, which also removes an earlier run's renders of views this
+    one lacks), metrics.json last (`atomic_path`): a write that fails (a full disk) changes no
+    earlier output and removes DIR if this call made it."""
+    out_dir = Path(out_dir)
+    made = not out_dir.exists()
+    widths = sorted({v["width"] for v in result["per_view"]})
+    metrics = {"psnr": result["psnr"], "ssim": result["ssim"], "per_view": [
+        {"name": v["name"], "psnr": v["psnr"], "ssim": v["ssim"]}
+        for v in result["per_view"]], "split": split,
+        "size": widths[0] if len(widths) == 1 else widths,
+        "background": [float(c) for c in background], "seconds": result["seconds"],
+        "model": str(model)}
+    try:
+        with atomic_folder(out_dir / "renders", stale="*.png") as renders:
+            _write_renders(result, renders)
+            write_json(out_dir / "metrics.json", metrics)  # inside: a failure moves no render
+    except UserError:
+        if made:
+            shutil.rmtree(out_dir, ignore_errors=True)  # holds only what this call wrote
+        raise
+    print(format_table(result["per_view"], result["psnr"], result["ssim"]))
+    return metrics
+
+
+def _write_renders(result: dict, renders_dir: Path) -> None:
     names = [file_name(v["name"]) for v in result["per_view"]]
     if len(set(names)) != len(names):  # two views whose names differ only in odd characters
         names = [f"{i:03d}_{name}" for i, name in enumerate(names)]
     for name, picture in zip(names, result["renders"]):
         save_image(renders_dir / name, picture)
-    widths = sorted({v["width"] for v in result["per_view"]})
-    metrics = {"psnr": result["psnr"], "ssim": result["ssim"], "per_view": [
-        {"name": v["name"], "psnr": v["psnr"], "ssim": v["ssim"]} for v in result["per_view"]],
-        "split": split, "size": widths[0] if len(widths) == 1 else widths,
-        "background": [float(c) for c in background], "seconds": result["seconds"],
-        "model": str(model)}
-    write_json(Path(out_dir) / "metrics.json", metrics)
-    print(format_table(result["per_view"], result["psnr"], result["ssim"]))
-    return metrics
 
 
 def format_table(per_view: list[dict], mean_psnr: float, mean_ssim: float) -> str:

@@ -37,6 +37,8 @@ def read_image(path: str | os.PathLike, where: str | None = None) -> np.ndarray:
                         ) from None
     if pixels.shape[0] == 0 or pixels.shape[1] == 0:
         raise UserError(f"{prefix}: image has zero size")
+    if not np.isfinite(pixels).all():  # a float TIFF (mode F) can hold them
+        raise UserError(f"{prefix}: holds NaN or infinite pixel values")
     return pixels
 
 

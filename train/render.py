@@ -15,7 +15,7 @@ from tqdm.auto import tqdm
 from export.format.conventions import psnr
 from export.format.errors import UserError, check_writable
 from export.format.posefile import read_poses_file, render_camera, write_posed_npz
-from train.checkpoint import build_model, load_checkpoint
+from train.checkpoint import build_model, load_checkpoint, scene_render_config
 from train.fast import render_rays
 from train.models import NerfMLP
 from train.rays import get_rays
@@ -65,7 +65,7 @@ def render_poses_file(checkpoint, poses_path, out_path, chunk=2**15, device="cpu
     if payload["kind"] == "image":
         raise UserError(f"{checkpoint}: an image model has no poses to render; "
                         f"use nerf-view for image models")
-    render_config = payload["render_config"]
+    render_config = scene_render_config(payload, checkpoint)
     model = build_model(payload, checkpoint).to(device)
     data = read_poses_file(poses_path, render_config.get("background", (0.0, 0.0, 0.0)))
     K, (H, W) = render_camera(data, render_config["intrinsics"],

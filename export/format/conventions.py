@@ -96,6 +96,19 @@ def intrinsics_from_fov(camera_angle_x: float, width: int, height: int) -> np.nd
                                  [0.0, 0.0, 1.0]])
 
 
+def intrinsics_from_vertical_fov(fov_degrees: float, width: int, height: int) -> np.ndarray:
+    """The project's K for a centred pinhole with square pixels and this vertical field of
+    view in degrees (nerfstudio's and instant-ngp's `fov`)."""
+    focal = 0.5 * height / math.tan(0.5 * math.radians(fov_degrees))
+    return from_file_intrinsics([[focal, 0.0, 0.5 * width], [0.0, focal, 0.5 * height],
+                                 [0.0, 0.0, 1.0]])
+
+
+def vertical_fov(K, height: int) -> float:
+    """Degrees: the vertical field of view of K for images `height` pixels tall."""
+    return math.degrees(2.0 * math.atan(0.5 * height / float(np.asarray(K)[1, 1])))
+
+
 def scale_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
     """K [3, 3] of a camera whose images have size from_hw = (H, W), for the same camera's
     images resized to to_hw = (H', W'). Returns [3, 3] float64.

@@ -7,12 +7,14 @@ is written through `atomic_path` (a temporary file beside the target, renamed on
 from __future__ import annotations
 
 import contextlib
+import fnmatch
 import functools
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Sequence
 
 EXIT_USAGE = 2
 EXIT_INTERRUPT = 130  # 128 + SIGINT, what a shell reports for Ctrl-C
@@ -59,6 +61,68 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
+PARTIAL = ".partial."
+"""How atomic_folder's temporaries are named: `path/.partial.XXXX` in an existing folder,
+`.<name>.partial.XXXX` beside a new one."""
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | os.PathLike, stale: str | Sequence[str] = ()) -> Iterator[Path]:
+    """Yield a temporary folder; when the block succeeds its files move into `path` (created
+    if needed; files of the same name are replaced), otherwise it is removed: a render of many
+    views that fails midway (a full disk) leaves neither a half-filled folder nor a changed
+    earlier one. Moves are renames on one file system.
+
+    stale: glob patterns (fnmatch) of the file names the command writes, e.g. "view_*.png".
+    On success the files in `path` that match one and that this run did not write are
+    removed, so that 48 frames rendered into a folder holding 96 leave exactly 48; files
+    that match none are kept.
+
+    The temporary is made inside `path` when it exists (so a writable folder under a
+    read-only one takes output), else beside it. Temporaries of that name left by a killed
+    run are removed first: one writer per folder at a time (a second one writing into the
+    same folder at once is not supported: its temporary would be swept).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path}: is a file; give a folder")
+    patterns = (stale,) if isinstance(stale, str) else tuple(stale)
+    parent = path.parent if str(path.parent) else Path(".")
+    _sweep(parent, f".{path.name}{PARTIAL}")
+    if path.is_dir():
+        where, prefix = path, PARTIAL
+        _sweep(where, prefix)
+    else:
+        where, prefix = ensure_dir(parent), f".{path.name}{PARTIAL}"
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=where))
+    except OSError as error:
+        raise UserError(f"{path}: cannot write here ({error.strerror})") from None
+    try:
+        yield tmp
+        ensure_dir(path)
+        written = set()
+        for item in sorted(tmp.iterdir()):
+            os.replace(item, path / item.name)
+            written.add(item.name)
+        for old in sorted(path.iterdir()):
+            if (old.name not in written and old.is_file() and not old.is_symlink()
+                    and any(fnmatch.fnmatchcase(old.name, p) for p in patterns)):
+                old.unlink()
+    except OSError as error:
+        raise UserError(f"{path}: cannot write ({error.strerror or error})") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _sweep(folder: Path, prefix: str) -> None:
+    """Remove the temporary folders named `prefix`... in `folder` (a killed run's)."""
+    with contextlib.suppress(OSError):
+        for entry in folder.iterdir():
+            if entry.name.startswith(prefix) and entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry, ignore_errors=True)
+
+
 def check_writable(path: str | os.PathLike) -> Path:
     """Before long work (a render of many views, a bake): the UserError `atomic_path` would
     raise at the end, raised now. Checks that `path` is no folder and that its folder exists
@@ -73,6 +137,21 @@ def check_writable(path: str | os.PathLike) -> Path:
         raise UserError(f"{path}: output folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise UserError(f"{path}: cannot write here (Permission denied)")
+    return path
+
+
+def check_folder_writable(path: str | os.PathLike) -> Path:
+    """Before long work whose outputs go to the folder `path` (made later, with `ensure_dir`):
+    the UserError that would come at the end, raised now. Checks that the nearest existing
+    folder on the way is a folder and takes new files; creates and writes nothing."""
+    path = Path(path)
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"{path}: cannot create output folder ({existing} is a file)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"{path}: cannot create output folder here (Permission denied)")
     return path
 
 

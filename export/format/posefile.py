@@ -105,17 +105,27 @@ def check_poses(source, poses, n_views: int | None = None) -> np.ndarray:
     if poses.shape[1] == 3:
         bottom = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (len(poses), 1, 4))
         poses = np.concatenate((poses, bottom), axis=1)
-    rotations = poses[:, :3, :3]
+    return check_rigid(source, poses)
+
+
+def check_rigid(where, poses) -> np.ndarray:
+    """`poses` ([N, 4, 4], or one [4, 4]) unchanged if each is a rigid transform within
+    ROTATION_TOL (|RᵀR − I|, |det R − 1|, bottom row 0 0 0 1); otherwise a UserError naming
+    `where` and the first bad pose ("where: pose 3 is not a rigid …", or "where: not a rigid …"
+    for one pose) with the numbers that fail. The one rigidity test of every pose reader."""
+    stack = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    rotations = stack[:, :3, :3]
     gram_error = np.abs(rotations.transpose(0, 2, 1) @ rotations - np.eye(3)).max(axis=(1, 2))
-    det_error = np.abs(np.linalg.det(rotations) - 1.0)
-    row_error = np.abs(poses[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
-    bad = np.flatnonzero((gram_error > ROTATION_TOL) | (det_error > ROTATION_TOL)
+    det = np.linalg.det(rotations)
+    row_error = np.abs(stack[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    bad = np.flatnonzero((gram_error > ROTATION_TOL) | (np.abs(det - 1.0) > ROTATION_TOL)
                          | (row_error > ROTATION_TOL))
     if bad.size:
         i = bad[0]
-        raise UserError(f"{source}: pose {i} is not a rigid camera-to-world transform "
-                        f"(|RᵀR − I| = {gram_error[i]:.2g}, det R = "
-                        f"{np.linalg.det(rotations[i]):.4g}, bottom row {poses[i, 3].tolist()})")
+        label = f"{where}:" if np.ndim(poses) == 2 else f"{where}: pose {i} is"
+        raise UserError(f"{label} not a rigid camera-to-world transform (|RᵀR − I| = "
+                        f"{gram_error[i]:.2g}, det R = {det[i]:.4g}, "
+                        f"bottom row {stack[i, 3].tolist()})")
     return poses
 
 

@@ -229,3 +229,23 @@ def test_a_bad_provider_is_refused_before_anything_is_exported(checkpoints, tmp_
     extra = [str(tmp_path / e) if e.endswith(".ply") else e for e in extra]
     assert_refused(capsys, [checkpoints["scene"], "-o", tmp_path / "m.onnx", "--provider",
                             "bogus", *extra], "unknown provider 'bogus'", leftover_dir=tmp_path)
+
+
+def test_without_torch_an_export_says_in_one_line_to_install_the_training_extra(
+        checkpoints, env_without, tmp_path):
+    """The viewer's plain install (`pip install .`) has no torch: exporting a checkpoint is one
+    line naming the missing module and the extra, exit 2, nothing written; --help works."""
+    env = env_without("torch", "onnxscript", "matplotlib", "skimage")
+    out = tmp_path / "out"
+    out.mkdir()
+    result = subprocess.run([sys.executable, "-m", "export", str(checkpoints["image"]), "-o",
+                             str(out / "m.onnx")], capture_output=True, text=True,
+                            cwd=ROOT, env=env)
+    assert result.returncode == 2, result.stderr
+    assert result.stdout == "" and result.stderr.count("\n") == 1, result.stderr
+    assert result.stderr.startswith("nerf-export: error: torch is not installed")
+    assert 'pip install "nerf-onnx[train]"' in result.stderr
+    assert list(out.iterdir()) == []
+    help_text = subprocess.run([sys.executable, "-m", "export", "--help"], capture_output=True,
+                               text=True, cwd=ROOT, env=env)
+    assert help_text.returncode == 0 and "--mesh" in help_text.stdout, help_text.stderr

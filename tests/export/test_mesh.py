@@ -282,6 +282,72 @@ def test_default_threshold_is_half_opaque_per_sample_step():
     assert 1 - math.exp(-sigma * 2.0 / 64) == pytest.approx(0.5, abs=1e-12)
 
 
+def soft_ball_grid(n: int = 33, peak: float = 500.0) -> mesh.SigmaGrid:
+    """σ = peak · max(0, 1 − r/0.5)² on an n³ grid over [−1, 1]³: a ball whose surface is
+    soft, so every threshold gives another silhouette radius r(t) = 0.5 (1 − √(t/peak))."""
+    axis = np.linspace(-1.0, 1.0, n)
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    r = np.sqrt(x * x + y * y + z * z)
+    sigma = (peak * np.maximum(0.0, 1.0 - r / 0.5) ** 2).astype(np.float32)
+    return mesh.SigmaGrid(sigma, np.full(3, -1.0), float(axis[1] - axis[0]), sigma.size)
+
+
+def parallel_rays(n: int = 41):
+    """n × n rays along +z through x, y ∈ [−0.8, 0.8], from z = −3 (t is distance)."""
+    u = np.linspace(-0.8, 0.8, n)
+    x, y = np.meshgrid(u, u, indexing="ij")
+    origins = np.stack((x.ravel(), y.ravel(), np.full(x.size, -3.0)), axis=1)
+    return origins, np.tile([0.0, 0.0, 1.0], (x.size, 1)), np.hypot(x, y).ravel()
+
+
+def test_ray_max_sigma_is_the_largest_sigma_along_each_ray():
+    grid = soft_ball_grid()
+    origins, directions, radial = parallel_rays()
+    found = mesh.ray_max_sigma(grid, origins, directions, near=1.0, far=5.0)
+    truth = 500.0 * np.maximum(0.0, 1.0 - radial / 0.5) ** 2  # at z = 0, the ray's closest point
+    # nearest grid point: off by at most half a cell diagonally, where σ's slope ≤ 2·500/0.5
+    np.testing.assert_allclose(found, truth, atol=2000.0 * grid.spacing * math.sqrt(3) / 2)
+    assert found[radial > 0.5 + grid.spacing].max() == 0.0  # rays that miss the ball
+    short = mesh.ray_max_sigma(grid, origins, directions, near=1.0, far=2.0)  # ends before it
+    assert short.max() == 0.0
+
+
+def test_calibration_recovers_the_threshold_of_a_known_silhouette():
+    grid = soft_ball_grid()
+    origins, directions, _ = parallel_rays()
+    ray_sigma = mesh.ray_max_sigma(grid, origins, directions, near=1.0, far=5.0)
+    for true_threshold in (20.0, 120.0):
+        silhouette = ray_sigma > true_threshold  # what the mesh at this level would cover
+        calibration = mesh.calibrate_threshold(ray_sigma, silhouette)
+        assert calibration.iou == pytest.approx(1.0, abs=1e-12)
+        # the winner lies in the gap of ray σ values around the true level (any t there
+        # covers the same rays), and is the largest candidate that does
+        below = ray_sigma[ray_sigma <= true_threshold].max()
+        above = ray_sigma[ray_sigma > true_threshold].min()
+        assert below <= calibration.threshold < above
+        better = calibration.candidates[calibration.ious >= calibration.iou]
+        assert calibration.threshold == better.max()
+    with pytest.raises(UserError, match="transparent everywhere"):
+        mesh.calibrate_threshold(ray_sigma, np.zeros(len(ray_sigma), bool))
+
+
+def test_auto_threshold_meshes_the_silhouette_the_model_renders(spheres, tmp_path, opengl,
+                                                               capsys):
+    out = tmp_path / "auto.ply"
+    assert cli.main([str(spheres["sphere"]), "--mesh", str(out), "--resolution", "32"]) == 0
+    printed = capsys.readouterr().out
+    assert "(auto: its surface covers the model's own silhouettes" in printed
+    iou = float(printed.split("with IoU ")[1].split(")")[0])
+    # a step σ: the mesh's silhouette is the rendered one up to the grid; at 24 px over a
+    # 32³ grid the boundary pixels (~1/4 of the silhouette) move with half a cell
+    assert iou > 0.9
+    vertex = plyfile.PlyData.read(str(out))["vertex"]
+    points = np.stack([vertex[k] for k in "xyz"], axis=1)
+    on_sphere = distance_to(points, CENTER)
+    on_sphere = on_sphere[on_sphere < RADIUS + 0.2]  # not the floater or hidden blob
+    np.testing.assert_allclose(on_sphere, RADIUS, atol=SPACING)
+
+
 @pytest.mark.parametrize(("text", "expected"), [
     ("auto", None), ("AUTO", None), ("-1,-1,-1,1,1,2", ([-1, -1, -1], [1, 1, 2]))])
 def test_box_syntax(text, expected):
@@ -396,3 +462,22 @@ def test_mesh_is_written_in_the_data_files_frame(spheres, tmp_path):
     assert cli.main([str(path), "--mesh", str(out2), *MESH_ARGS, f"--box={box}"]) == 0
     xyz2 = np.stack([plyfile.PlyData.read(str(out2))["vertex"][k] for k in "xyz"], axis=1)
     assert len(xyz2) > 0 and (xyz2.min(axis=0) >= lower - 1e-4).all()
+
+
+def test_mesh_of_an_onnx_needs_no_torch_and_names_scikit_image_when_it_is_missing(
+        spheres, env_without, tmp_path):
+    """The viewer's plain install (no torch) meshes an .onnx once scikit-image is there (the
+    [mesh] extra); without it, --mesh is one line saying what to install, nothing written."""
+    out = tmp_path / "m.ply"
+    args = [sys.executable, "-m", "export", spheres["sphere"], "--mesh", out, "--resolution", 16]
+    meshed = subprocess.run(list(map(str, args)), capture_output=True, text=True, cwd=ROOT,
+                            env=env_without("torch", "onnxscript", "matplotlib"))
+    assert meshed.returncode == 0, meshed.stderr
+    assert len(plyfile.PlyData.read(out)["vertex"]) > 0
+    out.unlink()
+    refused = subprocess.run(list(map(str, args)), capture_output=True, text=True, cwd=ROOT,
+                             env=env_without("torch", "onnxscript", "matplotlib", "skimage"))
+    line = one_line_error(refused)
+    assert line.startswith("nerf-export: error: --mesh needs scikit-image"), line
+    assert 'pip install "nerf-onnx[mesh]"' in line
+    assert not out.exists()

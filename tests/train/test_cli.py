@@ -1,11 +1,14 @@
+import argparse
 import json
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from train.checkpoint import load_checkpoint
+from train.cli import build_parser
 
 
 def _cli(*args):
@@ -104,3 +107,62 @@ def test_cli_scene_on_a_nerf_synthetic_split_with_a_random_background(module_sce
                 "--iterations", 2, "--out", tmp_path / "jpeg", "--device", "cpu", "--quiet")
     assert proc.returncode == 2 and "needs images with an alpha" in proc.stderr
     assert not (tmp_path / "jpeg").exists()
+
+
+TRAIN_EXTRA_HINT = 'pip install "nerf-onnx[train]"'
+
+
+@pytest.mark.parametrize("args", [["--help"], ["scene", "procedural", "--preset", "fast",
+                                             "--out", "run"]])
+def test_without_torch_a_command_says_in_one_line_to_install_the_training_extra(
+        env_without, tmp_path, args):
+    """The viewer's plain install (`pip install .`) has no torch: `--help` and every command
+    answer with one line naming the missing module and the extra, exit 2, nothing written."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "train", *args], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120,
+                          env=env_without("torch", "onnxscript", "matplotlib", "skimage"))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout == ""
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.startswith("nerf-train: error: torch is not installed")
+    assert TRAIN_EXTRA_HINT in proc.stderr
+    assert not out.exists()
+
+
+def test_a_command_missing_matplotlib_names_it_and_the_training_extra(env_without, tmp_path):
+    """torch present, matplotlib not (a partial install): the image command imports its plots
+    when it runs, and that import becomes the same one line."""
+    image = tmp_path / "tiny.png"
+    Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(image)
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "train", "image", str(image), "--iterations",
+                           "1", "--out", str(out)], capture_output=True, text=True,
+                          timeout=120, env=env_without("matplotlib"))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1, proc.stderr
+    assert proc.stderr.startswith("nerf-train: error: matplotlib is not installed")
+    assert TRAIN_EXTRA_HINT in proc.stderr
+
+
+def _subcommands() -> dict[str, argparse.ArgumentParser]:
+    parser = build_parser()
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+
+def test_help_shows_every_default_and_that_scene_flags_default_to_the_preset():
+    """argparse prints no help line, so no default, for an option without help text."""
+    commands = _subcommands()
+    for name, parser in commands.items():
+        for action in parser._actions:
+            if action.option_strings and action.default not in (None, False, argparse.SUPPRESS):
+                assert action.help, (f"nerf-train {name} {action.option_strings[0]}: --help "
+                                     f"hides its default {action.default!r}")
+    image = " ".join(commands["image"].format_help().split())
+    assert "training steps (default: 10000)" in image
+    assert "(default: 5670)" in image
+    scene = {a.dest: a for a in commands["scene"]._actions}
+    for dest in ("iterations", "lr", "samples", "near", "far", "rays_per_batch", "eval_every",
+                 "precision", "chunk", "width", "background_opacity", "pixel_jitter",
+                 "tv_weight", "seed", "perturb"):
+        assert scene[dest].default is None and "(default: from --preset" in scene[dest].help, dest

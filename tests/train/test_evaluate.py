@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from export.format.errors import UserError
+from train import evaluate
 from train.evaluate import (EvalViews, SSIM_SETTINGS, evaluate_views, file_name,
                             format_table, over_background, ssim, write_outputs)
 
@@ -130,6 +133,33 @@ def test_write_outputs_metrics_renders_and_table(tmp_path, capsys):
     np.testing.assert_allclose(render / 255.0, views.images[0], atol=0.5 / 255 + 1e-6)
     table = capsys.readouterr().out
     assert "test/r_1" in table and "mean of 2" in table
+
+
+def test_write_outputs_into_an_earlier_run_replaces_its_renders_whole_or_not_at_all(
+        tmp_path, monkeypatch, capsys):
+    """A re-run into the same folder that fails (a full disk at metrics.json) leaves the
+    earlier renders as they were; one that succeeds leaves exactly its own renders."""
+    views, rgb, opacity = _views(n=2)
+    result = evaluate_views(lambda p, K, H, W: (rgb[0], opacity[0]), views, progress=False)
+    out = tmp_path / "eval"
+    (out / "renders").mkdir(parents=True)
+    earlier = ["notes.txt", "test_r_0.png", "test_r_1.png", "test_r_7.png"]
+    for name in earlier:
+        (out / "renders" / name).write_bytes(b"earlier")
+
+    def full_disk(path, data):
+        raise UserError(f"{path}: cannot write (No space left on device)")
+
+    monkeypatch.setattr(evaluate, "write_json", full_disk)
+    with pytest.raises(UserError, match="metrics.json: cannot write"):
+        write_outputs(result, out, model="m.onnx", split="test", background=(1.0, 1.0, 1.0))
+    assert sorted(os.listdir(out)) == ["renders"]
+    assert sorted(os.listdir(out / "renders")) == earlier
+    assert {(out / "renders" / name).read_bytes() for name in earlier} == {b"earlier"}
+    monkeypatch.undo()
+    write_outputs(result, out, model="m.onnx", split="test", background=(1.0, 1.0, 1.0))
+    assert sorted(os.listdir(out / "renders")) == ["notes.txt", "test_r_0.png", "test_r_1.png"]
+    assert sorted(os.listdir(out)) == ["metrics.json", "renders"]
 
 
 def test_file_names_and_table_format():

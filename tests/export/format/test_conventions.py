@@ -26,8 +26,9 @@ def test_perfect_match_is_infinite_and_negative_rejected():
 import numpy as np  # noqa: E402
 
 from export.format.conventions import (GL_TO_CV, from_file_intrinsics, intrinsics_from_fov,  # noqa: E402
-                                       psnr as image_psnr, scale_intrinsics, scene_radius,
-                                       to_file_intrinsics, view_intrinsics)
+                                       intrinsics_from_vertical_fov, psnr as image_psnr,
+                                       scale_intrinsics, scene_radius, to_file_intrinsics,
+                                       vertical_fov, view_intrinsics)
 
 
 def test_file_intrinsics_round_trip_and_move_half_a_pixel():
@@ -40,6 +41,13 @@ def test_file_intrinsics_round_trip_and_move_half_a_pixel():
 def test_intrinsics_from_fov_matches_blenders_focal():
     K = intrinsics_from_fov(2 * math.atan(0.5), 100, 80)  # tan(fov/2) = 0.5 -> f = W
     np.testing.assert_allclose(K, [[100, 0, 49.5], [0, 100, 39.5], [0, 0, 1]], atol=1e-12, rtol=0)
+
+
+def test_vertical_fov_and_intrinsics_are_inverse():
+    """nerfstudio's and instant-ngp's `fov` (vertical, degrees) to K and back."""
+    K = intrinsics_from_vertical_fov(90.0, 200, 100)  # hand-worked: f = 50 / tan 45° = 50
+    np.testing.assert_allclose(K, [[50, 0, 99.5], [0, 50, 49.5], [0, 0, 1]], atol=1e-12, rtol=0)
+    assert vertical_fov(K, 100) == pytest.approx(90.0, abs=1e-12)
 
 
 def test_scale_intrinsics_maps_the_image_plane_onto_itself():

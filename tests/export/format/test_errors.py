@@ -3,10 +3,11 @@ entry wrapper."""
 
 import os
 import stat
+from pathlib import Path
 
 import pytest
 
-from export.format.errors import (EXIT_USAGE, UserError, atomic_path, check_memory,
+from export.format.errors import (EXIT_USAGE, UserError, atomic_folder, atomic_path, check_memory,
                                   check_writable, cli_entry, ensure_dir)
 
 
@@ -96,3 +97,85 @@ def test_check_memory_refuses_more_than_is_available(monkeypatch):
         check_memory(2**31, "--width 9: a frame")
     monkeypatch.setattr(errors, "available_memory", lambda: None)  # unknown: not refused
     check_memory(2**60, "anything")
+
+
+def test_atomic_folder_adds_its_files_only_when_the_block_succeeds(tmp_path):
+    out = tmp_path / "views"
+    out.mkdir()
+    (out / "view_000.png").write_bytes(b"earlier")
+    (out / "notes.txt").write_bytes(b"kept")
+    with pytest.raises(UserError, match="views: cannot write"):
+        with atomic_folder(out) as folder:
+            (folder / "view_000.png").write_bytes(b"new")
+            raise OSError(28, "No space left on device")
+    assert (out / "view_000.png").read_bytes() == b"earlier"  # the earlier output untouched
+    assert sorted(os.listdir(tmp_path)) == ["views"]  # no temporary folder left
+    with atomic_folder(out) as folder:
+        (folder / "view_000.png").write_bytes(b"new")
+        (folder / "view_001.png").write_bytes(b"new")
+    assert sorted(os.listdir(out)) == ["notes.txt", "view_000.png", "view_001.png"]
+    assert (out / "view_000.png").read_bytes() == b"new"
+    assert sorted(os.listdir(tmp_path)) == ["views"]
+
+
+def test_atomic_folder_makes_nothing_when_the_block_fails(tmp_path):
+    with pytest.raises(RuntimeError):
+        with atomic_folder(tmp_path / "new" / "views"):
+            raise RuntimeError("inference failed")
+    assert sorted(os.listdir(tmp_path / "new")) == []
+    (tmp_path / "file").write_bytes(b"x")
+    with pytest.raises(UserError, match="is a file"):
+        with atomic_folder(tmp_path / "file"):
+            pass
+
+
+def test_atomic_folder_removes_its_own_stale_files_and_keeps_the_rest(tmp_path):
+    """48 frames into a folder of 96 from an earlier run leave exactly 48 (a %05d assembly
+    would pick up the old ones): files matching `stale` that this run did not write go."""
+    out = tmp_path / "frames"
+    out.mkdir()
+    for i in range(4):
+        (out / f"view_{i:03d}.png").write_bytes(b"earlier")
+    (out / "notes.txt").write_bytes(b"kept")
+    with pytest.raises(RuntimeError):  # a failed run removes nothing
+        with atomic_folder(out, stale="view_*.png") as folder:
+            (folder / "view_000.png").write_bytes(b"new")
+            raise RuntimeError("inference failed")
+    assert len(os.listdir(out)) == 5
+    with atomic_folder(out, stale=["view_*.png", "other_*.png"]) as folder:
+        (folder / "view_000.png").write_bytes(b"new")
+        (folder / "view_001.png").write_bytes(b"new")
+    assert sorted(os.listdir(out)) == ["notes.txt", "view_000.png", "view_001.png"]
+    assert (out / "view_001.png").read_bytes() == b"new"
+
+
+def test_atomic_folder_writes_into_a_writable_folder_under_a_read_only_one(tmp_path,
+                                                                          monkeypatch):
+    """`--out existing/` needs only `existing` writable: the temporary is made inside it."""
+    out = tmp_path / "views"
+    out.mkdir()
+    real_access = os.access
+    # tmp_path read-only, as root sees it (mode 0o500 stops no write for root)
+    monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != tmp_path
+                        and real_access(p, mode))
+    with atomic_folder(out) as folder:
+        assert folder.parent == out
+        (folder / "view_000.png").write_bytes(b"new")
+    assert sorted(os.listdir(out)) == ["view_000.png"]
+    assert sorted(os.listdir(tmp_path)) == ["views"]
+
+
+def test_atomic_folder_sweeps_the_temporaries_a_killed_run_left(tmp_path):
+    """A SIGKILL mid-render leaves its temporary (inside the folder, or beside a new one):
+    the next run into the same folder removes it."""
+    out = tmp_path / "views"
+    out.mkdir()
+    (out / ".partial.abc123").mkdir()
+    (out / ".partial.abc123" / "view_000.png").write_bytes(b"killed")
+    (tmp_path / ".views.partial.xyz").mkdir()
+    (tmp_path / ".views.partial.xyz" / "view_000.png").write_bytes(b"killed")
+    (out / ".partially-mine").write_bytes(b"kept")  # not a temporary's name: kept
+    with atomic_folder(out) as folder:
+        (folder / "view_000.png").write_bytes(b"new")
+    assert sorted(os.listdir(out)) == [".partially-mine", "view_000.png"]
+    assert sorted(os.listdir(tmp_path)) == ["views"]

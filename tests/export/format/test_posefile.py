@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from export.format.errors import UserError
-from export.format.posefile import read_poses_file
+from export.format.posefile import check_rigid, read_poses_file
 
 
 def test_reads_poses_images_and_intrinsics(tmp_path):
@@ -55,6 +55,25 @@ def test_bad_files(tmp_path, arrays, message):
     with pytest.raises(UserError, match="bad.npz") as info:
         read_poses_file(tmp_path / "bad.npz")
     assert message in str(info.value)
+
+
+def test_check_rigid_names_the_first_bad_pose_of_a_stack_or_the_one_pose():
+    """The one rigidity test: the posefile readers and the viewer's camera-path files."""
+    turn = np.eye(4)
+    turn[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    poses = np.stack([np.eye(4), turn, np.eye(4)])
+    assert check_rigid("ok.npz", poses) is poses
+    poses[2, 0, 1] = 0.5  # a shear
+    with pytest.raises(UserError, match=r"^s.npz: pose 2 is not a rigid camera-to-world "
+                                        r"transform \(\|RᵀR − I\| = 0.5"):
+        check_rigid("s.npz", poses)
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(UserError, match=r"^path.json: frame 0: not a rigid .*det R = -1"):
+        check_rigid("path.json: frame 0", mirror)
+    projective = np.eye(4)
+    projective[3, 2] = 0.1
+    with pytest.raises(UserError, match=r"bottom row \[0.0, 0.0, 0.1, 1.0\]"):
+        check_rigid("p", projective)
 
 
 def test_missing_and_not_a_zip(tmp_path):
