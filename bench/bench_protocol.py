@@ -3,16 +3,22 @@ score the 50 official test views with `nerf-train eval` (PSNR, SSIM) at the same
 
     python bench/bench_protocol.py                                  # 100 px, white, 300 s
     python bench/bench_protocol.py --sizes 100,200 --backgrounds white,black --budgets 300,900
+    python bench/bench_protocol.py --plot docs/protocol_psnr_vs_time.png   # + the curve
 
 Runs one after the other (never in parallel: two heavy jobs on 2 cores slow each other many
 times over). Each run goes to bench/out/protocol_<size>_<background>_<budget>s/ (refused if it
-exists: pass --overwrite). Prints one table row per run.
+exists: pass --overwrite). Prints one table row per run, and with --snapshot-every S (default
+60) the test-view PSNR/SSIM against wall time: the run writes checkpoint.pt every S seconds
+(atomically, by rename), the bench hard-links each one as it appears (free: no copy, no pause
+of the run), and scores every snapshot after training, so the scoring costs the run nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import subprocess
 import sys
 import time
@@ -20,6 +26,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
 
 from bench.common import machine, table  # noqa: E402
 
@@ -32,21 +40,85 @@ def run(args: list[str]) -> None:
     subprocess.run([sys.executable, *args], check=True, cwd=ROOT)
 
 
-def one(size: int, background: str, budget: float, overwrite: bool) -> list:
+def train_with_snapshots(args: list[str], checkpoint: Path, snapshots: Path) -> None:
+    """Run training; hard-link every checkpoint.pt it renames into place into `snapshots`."""
+    print("$", " ".join(args), flush=True)
+    snapshots.mkdir(parents=True, exist_ok=True)
+    seen = None
+    with subprocess.Popen([sys.executable, *args], cwd=ROOT) as process:
+        while True:
+            done = process.poll() is not None
+            try:
+                stat = checkpoint.stat()
+            except FileNotFoundError:
+                stat = None
+            if stat is not None and (stat.st_ino, stat.st_mtime_ns) != seen:
+                seen = (stat.st_ino, stat.st_mtime_ns)
+                target = snapshots / f"checkpoint_{len(list(snapshots.iterdir())):03d}.pt"
+                os.link(checkpoint, target)
+            if done:
+                break
+            time.sleep(0.5)
+    if process.returncode != 0:
+        raise SystemExit(f"training failed with exit code {process.returncode}")
+
+
+def score(checkpoint: Path, size: int, background: str, out: Path) -> dict:
+    run(["-m", "train", "eval", str(checkpoint), str(DATA), "--split", "test", "--size",
+         str(size), "--background", background, "--out", str(out), "--quiet"])
+    return json.loads((out / "metrics.json").read_text())
+
+
+def one(size: int, background: str, budget: float, overwrite: bool,
+        snapshot_every: float) -> tuple[list, list]:
+    """(table row, [(seconds, iteration, test PSNR, test SSIM)] for each snapshot)."""
     folder = OUT / f"protocol_{size}_{background}_{budget:g}s"
+    if overwrite and folder.exists():
+        shutil.rmtree(folder)
     start = time.perf_counter()
-    run(["-m", "train", "scene", str(DATA), "--preset", "fast", "--size", str(size),
+    train_with_snapshots(
+        ["-m", "train", "scene", str(DATA), "--preset", "fast", "--size", str(size),
          "--background", background, "--time-budget", str(budget), "--out", str(folder),
-         "--quiet", *(["--overwrite"] if overwrite else [])])
+         "--checkpoint-every", str(snapshot_every), "--quiet"],
+        folder / "checkpoint.pt", folder / "snapshots")
     trained = time.perf_counter() - start
     metrics = json.loads((folder / "metrics.json").read_text())
     score_bg = "white" if background == "random" else background
-    run(["-m", "train", "eval", str(folder / "checkpoint.pt"), str(DATA), "--split", "test",
-         "--size", str(size), "--background", score_bg, "--out", str(folder / "eval_test"),
-         "--quiet"])
-    result = json.loads((folder / "eval_test" / "metrics.json").read_text())
-    return [f"{size}×{size}", background, f"{budget:g} s", metrics.get("iterations", "?"),
-            round(trained), len(result["per_view"]), result["psnr"], result["ssim"]]
+    curve = []
+    for snapshot in sorted((folder / "snapshots").glob("checkpoint_*.pt")):
+        payload = torch.load(snapshot, map_location="cpu", weights_only=False)
+        seconds, iteration = float(payload["metrics"].get("seconds", 0.0)), payload["iteration"]
+        if curve and iteration == curve[-1][1]:
+            continue  # the same weights saved again (an evaluation right after a periodic save)
+        result = score(snapshot, size, score_bg, folder / "eval_snapshots" / snapshot.stem)
+        curve.append((seconds, iteration, result["psnr"], result["ssim"]))
+    result = score(folder / "checkpoint.pt", size, score_bg, folder / "eval_test")
+    (folder / "test_curve.json").write_text(json.dumps(curve))
+    row = [f"{size}×{size}", background, f"{budget:g} s", metrics.get("iterations", "?"),
+           round(trained), len(result["per_view"]), result["psnr"], result["ssim"]]
+    return row, curve
+
+
+def plot(curves: dict[str, list], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    for label, curve in curves.items():
+        seconds = [c[0] for c in curve]
+        a.plot(seconds, [c[2] for c in curve], marker="o", label=label)
+        b.plot(seconds, [c[3] for c in curve], marker="o", label=label)
+    a.set(xlabel="training wall time (s, 2 cores)", ylabel="PSNR (dB), 50 test views",
+          title="lego_blender_200 test split")
+    b.set(xlabel="training wall time (s, 2 cores)", ylabel="SSIM, 50 test views")
+    for axis in (a, b):
+        axis.grid(alpha=0.3)
+        axis.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
 
 
 def main() -> int:
@@ -55,16 +127,28 @@ def main() -> int:
     p.add_argument("--backgrounds", default="white")
     p.add_argument("--budgets", default="300")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--snapshot-every", type=float, default=60.0,
+                   help="seconds between the checkpoints scored on the test views")
+    p.add_argument("--plot", type=Path, default=None, help="write PSNR/SSIM vs time here")
     args = p.parse_args()
     if not DATA.is_dir():
         print(f"skipping: {DATA} not found")
         return 0
     print(f"# {machine()}")
-    rows = [one(int(size), background, float(budget), args.overwrite)
-            for size in args.sizes.split(",") for background in args.backgrounds.split(",")
-            for budget in args.budgets.split(",")]
+    rows, curves = [], {}
+    for size in args.sizes.split(","):
+        for background in args.backgrounds.split(","):
+            for budget in args.budgets.split(","):
+                row, curve = one(int(size), background, float(budget), args.overwrite,
+                                 args.snapshot_every)
+                rows.append(row)
+                curves[f"{size} px, {background}, {float(budget):g} s"] = curve
+                print(table(["seconds", "iteration", "test PSNR", "test SSIM"],
+                            [[round(c[0]), c[1], c[2], c[3]] for c in curve]), flush=True)
     print(table(["size", "background", "budget", "iterations", "train wall s", "test views",
                  "test PSNR", "test SSIM"], rows))
+    if args.plot is not None:
+        plot(curves, args.plot)
     return 0
 
 
