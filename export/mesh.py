@@ -25,6 +25,10 @@ foggy one (BENCHMARKS.md, "Geometry out").
 
 Grid: `resolution` points along the box's longest side, cubic cells (the shorter sides get
 fewer points), indexed [x, y, z].
+
+Length: box, σ grid, threshold calibration, surface, colours, points and the two file writers
+are one pipeline over one SigmaGrid; every function is short. The calibration (added last) is
+the piece to move out (export/threshold.py) when the next stage is added.
 """
 
 from __future__ import annotations
