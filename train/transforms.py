@@ -41,7 +41,6 @@ Every problem raises `UserError` with one line naming the json and the frame or 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -50,8 +49,8 @@ from pathlib import Path
 import numpy as np
 
 from export.format.conventions import GL_TO_CV, from_file_intrinsics
-from export.format.errors import UserError
-from export.format.posefile import check_poses, first_line
+from export.format.errors import UserError, read_json
+from export.format.posefile import check_poses
 from train.scene import look_at_point
 
 SPLIT_FILE = "transforms_{}.json"
@@ -214,12 +213,7 @@ def _layout(path: Path) -> tuple[str, dict[str, Path]]:
 
 
 def _read_json(path: Path) -> dict:
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise UserError(f"{path}: not readable JSON ({first_line(error)})") from None
-    if not isinstance(meta, dict):
-        raise UserError(f"{path}: not a transforms file (the JSON is not an object)")
+    meta = read_json(path, "a transforms file")
     if not isinstance(meta.get("frames"), list):
         raise UserError(f"{path}: needs a 'frames' list")
     if not meta["frames"]:

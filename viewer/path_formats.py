@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from export.format.conventions import GL_TO_CV, intrinsics_from_vertical_fov, pose_from_data_frame
-from export.format.errors import UserError
+from export.format.errors import UserError, read_json
 from export.format.posefile import check_rigid
 from viewer.camera_path import (DEFAULT_FPS, DEFAULT_SECONDS, CameraPath, frame_count,
                                 quaternion_to_matrix)
@@ -69,22 +69,6 @@ NGP_FROM_NERF = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 
 
 # --- reading: checks that name the file, the key and the frame --------------------------------
-
-def _load_json(path: Path) -> dict:
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such file") from None
-    except OSError as error:
-        raise UserError(f"{path}: cannot read ({error.strerror})") from None
-    except UnicodeDecodeError:
-        raise UserError(f"{path}: not a text file (a camera path is JSON)") from None
-    except json.JSONDecodeError as error:
-        raise UserError(f"{path}: not JSON ({error.msg}, line {error.lineno})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: a camera path is a JSON object, got {type(data).__name__}")
-    return data
-
 
 def _get(obj: dict, key: str, where: str):
     if not isinstance(obj, dict):
@@ -161,7 +145,7 @@ def read_path_file(path: str | Path) -> PathFile:
     """nerfstudio's camera_path.json (a "camera_path" key) or instant-ngp's base_cam.json (a
     "path" key), every value checked; UserError naming the file, key and frame otherwise."""
     path = Path(path)
-    data = _load_json(path)
+    data = read_json(path, "a camera path")
     if "camera_path" in data:
         return _read_nerfstudio(path, data)
     if "path" in data:

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Iterator
 
-from export.format.errors import UserError
+from export.format.errors import UserError, read_json
 
 SCRIPT_STEP_TIMEOUT = 120.0
 """Seconds one step may take before the script fails (a wait that never ends)."""
@@ -24,14 +24,7 @@ SCRIPT_STEP_TIMEOUT = 120.0
 def load_script(path: str | Path) -> list[dict]:
     """A JSON list of steps (see `Script`); UserError naming the file if unreadable."""
     path = Path(path)
-    try:
-        steps = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as error:
-        raise UserError(f"{path}: cannot read script ({error.strerror})") from None
-    except UnicodeDecodeError:
-        raise UserError(f"{path}: not a text file (a script is JSON)") from None
-    except json.JSONDecodeError as error:
-        raise UserError(f"{path}: not JSON ({error.msg}, line {error.lineno})") from None
+    steps = read_json(path, "a script", kind=None)
     if not isinstance(steps, list) or not all(isinstance(s, dict) and len(s) >= 1 for s in steps):
         raise UserError(f"{path}: a script is a JSON list of steps like {{\"key\": \"r\"}}")
     for i, step in enumerate(steps):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import fnmatch
 import functools
+import json
 import os
 import shutil
 import sys
@@ -191,6 +192,29 @@ def ensure_dir(path: str | os.PathLike) -> Path:
     if not os.access(path, os.W_OK):
         raise UserError(f"{path}: output folder is not writable")
     return path
+
+
+def read_json(path: str | os.PathLike, what: str, kind: type | None = dict):
+    """The JSON document in `path`, which must be a `kind` (dict, list, or None: anything); one
+    UserError naming the file otherwise. what: what the file is ("a camera path"), for the
+    messages."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise UserError(f"{path}: is a folder; {what} is a JSON file") from None
+    except OSError as error:
+        raise UserError(f"{path}: cannot read ({error.strerror})") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a text file ({what} is JSON)") from None
+    except json.JSONDecodeError as error:
+        raise UserError(f"{path}: not JSON ({error.msg}, line {error.lineno})") from None
+    if kind is not None and not isinstance(data, kind):
+        shape = {dict: "object", list: "list"}[kind]
+        raise UserError(f"{path}: {what} is a JSON {shape}, got {type(data).__name__}")
+    return data
 
 
 def cli_entry(main: Callable[..., int | None]) -> Callable[..., int]:

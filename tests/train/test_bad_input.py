@@ -204,7 +204,7 @@ def test_scene_refuses_a_bad_transforms_json(root, synthetic, battery, capsys, c
     json_path = folder / "transforms_train.json"
     if case == "json-is-a-list":
         json_path.write_text("[]")
-        words = ["not a transforms file"]
+        words = ["a transforms file is a JSON object"]
     else:
         edit, words = BLENDER_JSON_CASES[case]
         _edit_json(json_path, edit)
@@ -223,7 +223,7 @@ def test_scene_refuses_a_broken_json_or_png_in_a_folder(root, synthetic, battery
     bad = battery.broken_files(good, root / f"broken-{which}-files")[case]
     shutil.copy(bad, good)
     battery.refused(capsys, lambda: main(["scene", str(folder), *TINY]), str(good.name),
-                    *(["not readable JSON"] if which == "json" else ["frame 2"]))
+                    *(["JSON"] if which == "json" else ["frame 2"]))
 
 
 def test_scene_refuses_a_truncated_jpeg(root, module_scene_folders, battery, capsys):

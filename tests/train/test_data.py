@@ -281,7 +281,7 @@ def _not_a_scene(tmp_path):
     (_count_mismatch, "count.npz", "2 poses for 3 images"),
     (_empty_folder, "emptyscene", "no transforms_train.json or transforms.json in empty folder"),
     (_missing_png, "r_1.png", "missing image"),
-    (_bad_json, "transforms_train.json", "not readable JSON"),
+    (_bad_json, "transforms_train.json", "not JSON"),
     (_not_a_scene, "notes.txt", "not a scene"),
     (lambda tmp_path: tmp_path / "absent.npz", "absent.npz", "no such file"),
 ])

@@ -325,5 +325,5 @@ def test_not_a_transforms_folder(tmp_path):
                                         "in empty folder"):
         read_split(tmp_path / "empty")
     (tmp_path / "transforms.json").write_text("{not json")
-    with pytest.raises(UserError, match="transforms.json: not readable JSON"):
+    with pytest.raises(UserError, match="transforms.json: not JSON"):
         read_split(tmp_path)

@@ -19,7 +19,7 @@ def test_load_script_rejects_bad_files(tmp_path):
         path.write_text(text)
         with pytest.raises(UserError, match=fragment):
             load_script(path)
-    with pytest.raises(UserError, match="cannot read"):
+    with pytest.raises(UserError, match="missing.json: no such file"):
         load_script(tmp_path / "missing.json")
 
 
