@@ -47,6 +47,7 @@ from export.cli import calibrate_on_training_views  # noqa: E402
 from export.format.errors import UserError  # noqa: E402
 from export.format.occupancy import OccupancyGrid  # noqa: E402
 from export.format.runtime import open_model  # noqa: E402
+from export.threshold import CALIBRATION_VIEWS, default_threshold  # noqa: E402
 from viewer.gl import create_context  # noqa: E402
 from viewer.headless import HeadlessRenderer, write_png  # noqa: E402
 from viewer.rays import get_rays  # noqa: E402
@@ -190,7 +191,7 @@ def chamfer(a: np.ndarray, b: np.ndarray, limit: int = 300_000) -> float:
 
 
 def parse_thresholds(text: str) -> list[str | float]:
-    """"auto" (nerf-export's default: calibrated), "ln2" (mesh.default_threshold) or σ."""
+    """"auto" (nerf-export's default: calibrated), "ln2" (`default_threshold`) or σ."""
     return [v.strip() if v.strip() in ("auto", "ln2") else float(v) for v in text.split(",")]
 
 
@@ -207,10 +208,10 @@ def timed_mesh(model, box, resolution: int, occupancy, threshold: str | float,
         calibration = calibrate_on_training_views(model, grid)
         threshold, calibrate_s = calibration.threshold, time.perf_counter() - start
         print(f"- auto threshold σ = {threshold:.4g}: IoU {calibration.iou:.4f} against the "
-              f"model's own silhouettes of {mesh.CALIBRATION_VIEWS} training views, "
+              f"model's own silhouettes of {CALIBRATION_VIEWS} training views, "
               f"{calibrate_s:.1f} s")
     elif threshold == "ln2":
-        threshold = mesh.default_threshold(model.metadata)
+        threshold = default_threshold(model.metadata)
     start = time.perf_counter()
     vertices, faces, normals, dropped = mesh.extract_surface(grid, threshold, min_component)
     surface_s = time.perf_counter() - start
@@ -303,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         if threshold == "auto":
             threshold = calibrate_on_training_views(model, grid).threshold
         elif threshold == "ln2":
-            threshold = mesh.default_threshold(metadata)
+            threshold = default_threshold(metadata)
         try:
             vertices, faces, normals, dropped = mesh.extract_surface(grid, threshold,
                                                                      min_component)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from export import mesh
+from export import mesh, threshold
 from export.format.conventions import to_data_frame, view_intrinsics
 from export.format.cli import (OneLineArgumentParser, int_at_least, non_negative_int,
                                positive_float, positive_int)
@@ -88,8 +88,9 @@ def _add_geometry_arguments(parser: OneLineArgumentParser) -> None:
                           help="iso-level of the density σ (per world unit). Default auto: "
                                "calibrated on the model, the σ whose surface's silhouette best "
                                f"matches the model's own renders (opacity > "
-                               f"{mesh.SURFACE_OPACITY}) of {mesh.CALIBRATION_VIEWS} training "
-                               f"views at ≤ {mesh.CALIBRATION_WIDTH} px (printed, with that "
+                               f"{threshold.SURFACE_OPACITY}) of {threshold.CALIBRATION_VIEWS} "
+                               f"training views at ≤ {threshold.CALIBRATION_WIDTH} px (printed, "
+                               "with that "
                                "IoU). Higher: a thinner, crisper surface, holes where the model "
                                "is faint; lower: a fatter one that picks up fog. The σ range "
                                "found is printed; bench/bench_mesh.py sweeps it against "
@@ -223,16 +224,16 @@ def _write_mesh(args, model, source: str) -> None:
     print(f"σ on {'×'.join(map(str, grid.shape))} points over box {box}: {grid.evaluated:,} "
           f"evaluated{skipped} in {seconds:.1f} s, σ from {grid.sigma.min():.3g} to "
           f"{grid.sigma.max():.3g}")
-    threshold, auto = args.threshold, ""
-    if threshold is None:
+    sigma, auto = args.threshold, ""
+    if sigma is None:
         calibration = calibrate_on_training_views(model, grid)
-        threshold = calibration.threshold
+        sigma = calibration.threshold
         auto = (f" (auto: its surface covers the model's own silhouettes of "
-                f"{mesh.CALIBRATION_VIEWS} training views with IoU {calibration.iou:.3f})")
-    result, dropped = mesh.extract_mesh(infer, grid, threshold, min_component, args.chunk)
+                f"{threshold.CALIBRATION_VIEWS} training views with IoU {calibration.iou:.3f})")
+    result, dropped = mesh.extract_mesh(infer, grid, sigma, min_component, args.chunk)
     mesh.write_mesh(args.mesh, mesh.in_data_frame(result, frame))
     size_mb = args.mesh.stat().st_size / 1e6
-    print(f"threshold σ = {threshold:.4g}{auto}: {len(result.vertices):,} vertices, "
+    print(f"threshold σ = {sigma:.4g}{auto}: {len(result.vertices):,} vertices, "
           f"{len(result.faces):,} faces, {dropped} floater(s) under {min_component} points "
           f"dropped -> {args.mesh} ({size_mb:.1f} MB) in {time.perf_counter() - start:.1f} s")
 
@@ -242,26 +243,27 @@ def _threshold(text: str) -> float | None:
     return None if text.strip().lower() == "auto" else positive_float(text)
 
 
-def calibrate_on_training_views(model, grid: mesh.SigmaGrid) -> mesh.Calibration:
-    """`mesh.calibrate_threshold` against the model's own silhouettes (opacity >
+def calibrate_on_training_views(model, grid: mesh.SigmaGrid) -> threshold.Calibration:
+    """`threshold.calibrate_threshold` against the model's own silhouettes (opacity >
     SURFACE_OPACITY) of CALIBRATION_VIEWS evenly spread training views, rendered headless at
     most CALIBRATION_WIDTH wide."""
     metadata = model.metadata
     H, W = int(metadata["height"]), int(metadata["width"])
-    w = min(W, mesh.CALIBRATION_WIDTH)
+    w = min(W, threshold.CALIBRATION_WIDTH)
     h = max(1, round(H * w / W))
     K = view_intrinsics(np.asarray(metadata["intrinsics"], np.float64), (H, W), (h, w))
     poses = np.asarray(metadata["poses"], np.float64)
-    views = np.unique(np.linspace(0, len(poses) - 1, mesh.CALIBRATION_VIEWS).round().astype(int))
+    views = np.unique(np.linspace(0, len(poses) - 1, threshold.CALIBRATION_VIEWS).round()
+                      .astype(int))
     ray_sigma, silhouette = [], []
     with HeadlessRenderer(model) as renderer:
         for pose in poses[views]:
             frame = renderer.render(pose, h, w, K)
             origins, directions = get_rays(h, w, K, pose)
-            ray_sigma.append(mesh.ray_max_sigma(grid, origins, directions,
+            ray_sigma.append(threshold.ray_max_sigma(grid, origins, directions,
                                                 float(metadata["near"]), float(metadata["far"])))
-            silhouette.append(frame.opacity.reshape(-1) > mesh.SURFACE_OPACITY)
-    return mesh.calibrate_threshold(np.concatenate(ray_sigma), np.concatenate(silhouette))
+            silhouette.append(frame.opacity.reshape(-1) > threshold.SURFACE_OPACITY)
+    return threshold.calibrate_threshold(np.concatenate(ray_sigma), np.concatenate(silhouette))
 
 
 def _write_points(args, model) -> None:

@@ -14,21 +14,10 @@ trained on (that file's own scale and origin), through the metadata's `data_from
 (`in_data_frame`; a Blender folder is loaded scaled by 1/3, and its mesh comes out at the file's
 scale again), so the mesh lines up with the user's cameras. `--box` is given in that frame too.
 
-Threshold: σ is a density per unit length of the world frame, so a fixed number means
-different things in different scenes, and in one scene it depends on how sharp training made
-the field. The default (`--threshold auto`, `calibrate_threshold`) is calibrated on the model
-itself: the σ whose surface's silhouette best matches the model's own rendered silhouettes
-(opacity > ½) of its training views — what a person sees, no ground truth needed. A fixed
-alternative is `default_threshold`, the σ at which one of the model's sample steps δ =
-(far − near)/n_samples is half opaque (σ = ln 2/δ): right for a sharp field, too high for a
-foggy one (BENCHMARKS.md, "Geometry out").
+Threshold: the σ of the surface, `export.threshold` (calibrated on the model by default).
 
 Grid: `resolution` points along the box's longest side, cubic cells (the shorter sides get
 fewer points), indexed [x, y, z].
-
-Length: box, σ grid, threshold calibration, surface, colours, points and the two file writers
-are one pipeline over one SigmaGrid; every function is short. The calibration (added last) is
-the piece to move out (export/threshold.py) when the next stage is added.
 """
 
 from __future__ import annotations
@@ -56,8 +45,6 @@ Infer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 """infer(points [n, 3], directions [n, 3]) -> (rgb [n, 3] in [0, 1], sigma [n] raw density)."""
 
 DEFAULT_RESOLUTION = 256
-SURFACE_OPACITY = 0.5
-"""The default threshold is the σ at which one sample step of the model is this opaque."""
 DEFAULT_MIN_COMPONENT_AT_256 = 1000
 """Default floater size: a blob of fewer than 1000 grid points above the threshold at resolution
 256 (a ball ~12 cells across, 6e-5 of the box's volume) is dropped; at another resolution the
@@ -171,86 +158,6 @@ def scene_box(metadata: dict, occupancy: OccupancyGrid | None = None,
         center = np.asarray(metadata["scene_center"], np.float64)
         radius = np.full(3, float(metadata["scene_radius"]))
     return Box(center - radius, center + radius)
-
-
-def default_threshold(metadata: dict) -> float:
-    """σ = −ln(1 − SURFACE_OPACITY)/δ, δ = (far − near)/n_samples: the density at which one of
-    the model's own sample steps is half opaque (module docstring)."""
-    step = (float(metadata["far"]) - float(metadata["near"])) / int(metadata["n_samples"])
-    return -math.log1p(-SURFACE_OPACITY) / step
-
-
-CALIBRATION_CANDIDATES = 48
-"""Thresholds `calibrate_threshold` tries: log-spaced over the σ found on the grid."""
-CALIBRATION_VIEWS = 12
-"""Training views (evenly spread) whose silhouettes calibrate `--threshold auto`."""
-CALIBRATION_WIDTH = 64
-"""...rendered at most this wide (the silhouette's shape, not its detail, sets the threshold)."""
-
-
-@dataclass
-class Calibration:
-    """The `--threshold auto` result: the σ whose surface best covers the model's own
-    silhouettes, the IoU it reaches there, and every candidate tried (for a plot or a test)."""
-
-    threshold: float
-    iou: float
-    candidates: np.ndarray
-    ious: np.ndarray
-
-
-def ray_max_sigma(grid: SigmaGrid, origins: np.ndarray, directions: np.ndarray, near: float,
-                  far: float) -> np.ndarray:
-    """[n] the largest σ of the grid (nearest grid point) along each ray's segment near..far,
-    sampled every half grid spacing: the ray meets the surface {σ > t} iff this exceeds t
-    (up to the sampling). origins, directions: [n, 3] (directions not normalised: t is along
-    them, as near/far are)."""
-    origins = np.asarray(origins, np.float64).reshape(-1, 3)
-    directions = np.asarray(directions, np.float64).reshape(-1, 3)
-    length = np.linalg.norm(directions, axis=1).max()
-    steps = max(2, int(math.ceil((far - near) * length / (0.5 * grid.spacing))) + 1)
-    ts = np.linspace(near, far, steps)
-    shape = np.array(grid.shape)
-    best = np.zeros(len(origins), np.float32)
-    for first in range(0, len(origins), 4096):  # bounded memory: 4096 rays × steps points
-        o, d = origins[first:first + 4096], directions[first:first + 4096]
-        index = np.rint((o[:, None, :] + ts[None, :, None] * d[:, None, :] - grid.origin)
-                        / grid.spacing).astype(np.int64)
-        inside = ((index >= 0) & (index < shape)).all(axis=-1)
-        index = np.clip(index, 0, shape - 1)
-        values = np.where(inside, grid.sigma[index[..., 0], index[..., 1], index[..., 2]], 0.0)
-        best[first:first + 4096] = values.max(axis=1)
-    return best
-
-
-def calibrate_threshold(ray_sigma: np.ndarray, silhouette: np.ndarray,
-                        candidates: int = CALIBRATION_CANDIDATES) -> Calibration:
-    """The threshold whose surface's silhouette best matches `silhouette`.
-
-    ray_sigma: [n] `ray_max_sigma` of rays through the pixels of some views; silhouette: [n]
-    bool, those pixels' rendered opacity > SURFACE_OPACITY (the model's own silhouettes, no
-    ground truth needed). A ray is covered by the mesh {σ > t} iff ray_sigma > t; the candidate
-    t (log-spaced between the smallest and largest positive ray_sigma) with the best IoU wins
-    (the larger t on a tie: a tighter surface). Why not a fixed σ: the σ at which a trained
-    field's surface sits depends on how sharp training made it (a foggy model's surface is far
-    below ln 2/δ; `default_threshold`), while its rendered silhouette is what a person sees.
-    """
-    ray_sigma = np.asarray(ray_sigma, np.float32).reshape(-1)
-    silhouette = np.asarray(silhouette, bool).reshape(-1)
-    positive = ray_sigma[ray_sigma > 0]
-    if not silhouette.any() or len(positive) == 0:
-        raise UserError("--threshold auto: the model's training views are transparent "
-                        f"everywhere (no pixel has opacity > {SURFACE_OPACITY}) or σ is 0 on "
-                        "the whole grid: nothing to calibrate against; give --threshold SIGMA")
-    lows, highs = float(positive.min()), float(positive.max())
-    ts = np.geomspace(lows, highs, candidates) if highs > lows else np.array([lows])
-    ts = ts * (1 - 1e-6)  # strictly below each value, so the highest candidate covers something
-    ious = np.empty(len(ts))
-    for i, t in enumerate(ts):
-        covered = ray_sigma > t
-        ious[i] = (covered & silhouette).sum() / max(1, (covered | silhouette).sum())
-    best = len(ts) - 1 - int(np.argmax(ious[::-1]))  # the last maximum: the larger t
-    return Calibration(float(ts[best]), float(ious[best]), ts, ious)
 
 
 def default_min_component(resolution: int) -> int:

@@ -17,7 +17,7 @@ import torch
 import trimesh
 from onnx import TensorProto, helper, numpy_helper
 
-from export import cli, mesh
+from export import cli, mesh, threshold
 from export.format.errors import UserError
 from export.format.metadata import build_metadata, encode
 from export.format.occupancy import OccupancyGrid, pack_occupancy
@@ -278,7 +278,7 @@ def test_depth_points_hand_worked():
 
 def test_default_threshold_is_half_opaque_per_sample_step():
     metadata = {"near": 0.5, "far": 2.5, "n_samples": 64}
-    sigma = mesh.default_threshold(metadata)
+    sigma = threshold.default_threshold(metadata)
     assert 1 - math.exp(-sigma * 2.0 / 64) == pytest.approx(0.5, abs=1e-12)
 
 
@@ -303,22 +303,22 @@ def parallel_rays(n: int = 41):
 def test_ray_max_sigma_is_the_largest_sigma_along_each_ray():
     grid = soft_ball_grid()
     origins, directions, radial = parallel_rays()
-    found = mesh.ray_max_sigma(grid, origins, directions, near=1.0, far=5.0)
+    found = threshold.ray_max_sigma(grid, origins, directions, near=1.0, far=5.0)
     truth = 500.0 * np.maximum(0.0, 1.0 - radial / 0.5) ** 2  # at z = 0, the ray's closest point
     # nearest grid point: off by at most half a cell diagonally, where σ's slope ≤ 2·500/0.5
     np.testing.assert_allclose(found, truth, atol=2000.0 * grid.spacing * math.sqrt(3) / 2)
     assert found[radial > 0.5 + grid.spacing].max() == 0.0  # rays that miss the ball
-    short = mesh.ray_max_sigma(grid, origins, directions, near=1.0, far=2.0)  # ends before it
+    short = threshold.ray_max_sigma(grid, origins, directions, near=1.0, far=2.0)  # ends before it
     assert short.max() == 0.0
 
 
 def test_calibration_recovers_the_threshold_of_a_known_silhouette():
     grid = soft_ball_grid()
     origins, directions, _ = parallel_rays()
-    ray_sigma = mesh.ray_max_sigma(grid, origins, directions, near=1.0, far=5.0)
+    ray_sigma = threshold.ray_max_sigma(grid, origins, directions, near=1.0, far=5.0)
     for true_threshold in (20.0, 120.0):
         silhouette = ray_sigma > true_threshold  # what the mesh at this level would cover
-        calibration = mesh.calibrate_threshold(ray_sigma, silhouette)
+        calibration = threshold.calibrate_threshold(ray_sigma, silhouette)
         assert calibration.iou == pytest.approx(1.0, abs=1e-12)
         # the winner lies in the gap of ray σ values around the true level (any t there
         # covers the same rays), and is the largest candidate that does
@@ -328,7 +328,7 @@ def test_calibration_recovers_the_threshold_of_a_known_silhouette():
         better = calibration.candidates[calibration.ious >= calibration.iou]
         assert calibration.threshold == better.max()
     with pytest.raises(UserError, match="transparent everywhere"):
-        mesh.calibrate_threshold(ray_sigma, np.zeros(len(ray_sigma), bool))
+        threshold.calibrate_threshold(ray_sigma, np.zeros(len(ray_sigma), bool))
 
 
 def test_auto_threshold_meshes_the_silhouette_the_model_renders(spheres, tmp_path, opengl,
