@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from export import onnx_export, parity
+    from export import onnx_export
     from export.format import runtime
     from train.models import NerfConfig, NerfMLP
 

@@ -11,7 +11,7 @@ import onnx
 import pytest
 import torch
 
-from export import onnx_export, parity
+from export import onnx_export
 from export.format import metadata, runtime
 from export.format.errors import UserError
 from train import checkpoint

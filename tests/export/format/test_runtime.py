@@ -13,7 +13,7 @@ import pytest
 import torch
 from onnx import TensorProto, helper
 
-from export import onnx_export, parity
+from export import onnx_export
 from export.format import metadata, runtime
 from export.format.errors import UserError
 from train.checkpoint import MODEL_KINDS
