@@ -62,6 +62,23 @@ def test_occupancy_skipping_leaves_the_image_unchanged():
     assert field.occupied(points).float().mean() < 0.2
 
 
+def test_pruning_skips_the_samples_behind_a_surface_but_not_the_colour():
+    field = SphereField(FastConfig(radius=0.7, resolutions=(4,), occupancy_resolution=8))
+    evaluated = []
+    forward = field.forward_raw
+    field.forward_raw = lambda p, d: evaluated.append(p.shape[0]) or forward(p, d)
+    o, d = rays(400)
+    d = d * torch.tensor([0.3, 0.3, 1.0])  # a narrow bundle: most rays hit the ball
+    full = render_rays(field, o, d, 0.667, 2.0, 128, use_occupancy=False)
+    pruned = render_rays(field, o, d, 0.667, 2.0, 128, use_occupancy=False, prune_below=1e-3)
+    # the ball hides what is behind it: those samples never reach the full field
+    assert evaluated[1] < 0.7 * evaluated[0]
+    # what a dropped sample could add is at most its transmittance (< 1e-3, summed over a ray)
+    for name in ("rgb", "opacity"):
+        torch.testing.assert_close(getattr(pruned, name), getattr(full, name), atol=2e-3, rtol=0)
+    assert full.opacity.max() > 0.99  # some rays do hit the ball
+
+
 def test_lookup_split_across_threads_equals_the_exported_single_batch():
     """_features splits large inputs into one grid_sample batch entry per thread (torch's
     3D grid_sample parallelises over the batch only); values and gradients must equal the
