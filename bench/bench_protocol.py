@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -29,15 +30,10 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from bench.common import machine, table  # noqa: E402
+from bench.common import machine, run_python, table  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "lego_blender_200"
 OUT = ROOT / "bench" / "out"
-
-
-def run(args: list[str]) -> None:
-    print("$", " ".join(args), flush=True)
-    subprocess.run([sys.executable, *args], check=True, cwd=ROOT)
 
 
 def train_with_snapshots(args: list[str], checkpoint: Path, snapshots: Path) -> None:
@@ -64,22 +60,22 @@ def train_with_snapshots(args: list[str], checkpoint: Path, snapshots: Path) -> 
 
 
 def score(checkpoint: Path, size: int, background: str, out: Path) -> dict:
-    run(["-m", "train", "eval", str(checkpoint), str(DATA), "--split", "test", "--size",
-         str(size), "--background", background, "--out", str(out), "--quiet"])
+    run_python(["-m", "train", "eval", str(checkpoint), str(DATA), "--split", "test", "--size",
+                str(size), "--background", background, "--out", str(out), "--quiet"])
     return json.loads((out / "metrics.json").read_text())
 
 
 def one(size: int, background: str, budget: float, overwrite: bool,
-        snapshot_every: float) -> tuple[list, list]:
+        snapshot_every: float, train_args: list[str], tag: str) -> tuple[list, list]:
     """(table row, [(seconds, iteration, test PSNR, test SSIM)] for each snapshot)."""
-    folder = OUT / f"protocol_{size}_{background}_{budget:g}s"
+    folder = OUT / f"protocol_{size}_{background}_{budget:g}s{'_' + tag if tag else ''}"
     if overwrite and folder.exists():
         shutil.rmtree(folder)
     start = time.perf_counter()
     train_with_snapshots(
         ["-m", "train", "scene", str(DATA), "--preset", "fast", "--size", str(size),
          "--background", background, "--time-budget", str(budget), "--out", str(folder),
-         "--checkpoint-every", str(snapshot_every), "--quiet"],
+         "--checkpoint-every", str(snapshot_every), "--quiet", *train_args],
         folder / "checkpoint.pt", folder / "snapshots")
     trained = time.perf_counter() - start
     metrics = json.loads((folder / "metrics.json").read_text())
@@ -88,13 +84,15 @@ def one(size: int, background: str, budget: float, overwrite: bool,
     for snapshot in sorted((folder / "snapshots").glob("checkpoint_*.pt")):
         payload = torch.load(snapshot, map_location="cpu", weights_only=False)
         seconds, iteration = float(payload["metrics"].get("seconds", 0.0)), payload["iteration"]
-        if curve and iteration == curve[-1][1]:
-            continue  # the same weights saved again (an evaluation right after a periodic save)
+        soon = curve and seconds - curve[-1][0] < 0.9 * snapshot_every
+        if curve and (iteration == curve[-1][1] or soon):
+            continue  # the same weights again, or an evaluation's save soon after a periodic one
         result = score(snapshot, size, score_bg, folder / "eval_snapshots" / snapshot.stem)
         curve.append((seconds, iteration, result["psnr"], result["ssim"]))
     result = score(folder / "checkpoint.pt", size, score_bg, folder / "eval_test")
     (folder / "test_curve.json").write_text(json.dumps(curve))
-    row = [f"{size}×{size}", background, f"{budget:g} s", metrics.get("iterations", "?"),
+    row = [f"{size}×{size}", background, f"{budget:g} s", " ".join(train_args) or "-",
+           metrics.get("iterations", "?"),
            round(trained), len(result["per_view"]), result["psnr"], result["ssim"]]
     return row, curve
 
@@ -130,6 +128,9 @@ def main() -> int:
     p.add_argument("--snapshot-every", type=float, default=60.0,
                    help="seconds between the checkpoints scored on the test views")
     p.add_argument("--plot", type=Path, default=None, help="write PSNR/SSIM vs time here")
+    p.add_argument("--train-args", default="",
+                   help="extra `nerf-train scene` options for every run, e.g. '--tv-weight 0.1'")
+    p.add_argument("--tag", default="", help="suffix of the run folders (for --train-args runs)")
     args = p.parse_args()
     if not DATA.is_dir():
         print(f"skipping: {DATA} not found")
@@ -140,12 +141,13 @@ def main() -> int:
         for background in args.backgrounds.split(","):
             for budget in args.budgets.split(","):
                 row, curve = one(int(size), background, float(budget), args.overwrite,
-                                 args.snapshot_every)
+                                 args.snapshot_every, shlex.split(args.train_args), args.tag)
                 rows.append(row)
                 curves[f"{size} px, {background}, {float(budget):g} s"] = curve
                 print(table(["seconds", "iteration", "test PSNR", "test SSIM"],
                             [[round(c[0]), c[1], c[2], c[3]] for c in curve]), flush=True)
-    print(table(["size", "background", "budget", "iterations", "train wall s", "test views",
+    print(table(["size", "background", "budget", "options", "iterations", "train wall s",
+                 "test views",
                  "test PSNR", "test SSIM"], rows))
     if args.plot is not None:
         plot(curves, args.plot)

@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+"""The repository: where the benchmarks run their commands."""
 
 
 def machine() -> str:
@@ -31,3 +38,11 @@ def table(header: list[str], rows: list[list]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def run_python(args: list[str]) -> float:
+    """Run `python ARGS` in the repository (echoed first, failing loudly); its wall seconds."""
+    print("$", " ".join(args), flush=True)
+    start = time.perf_counter()
+    subprocess.run([sys.executable, *args], check=True, cwd=ROOT)
+    return time.perf_counter() - start
