@@ -188,7 +188,9 @@ def _add_preset_arguments(p) -> None:
                    help="random rays across all images per step (default: from --preset; "
                         "course: one whole image)")
     p.add_argument("--eval-every", type=positive_int,
-                   help="evaluate the held-out views every N iterations" + FROM_PRESET)
+                   help="evaluate the held-out views every N iterations (default: from "
+                        "--preset; fast: every 500 while evaluating stays under 10%% of the "
+                        "run's time, so large images are not mostly evaluated; given: every N)")
     p.add_argument("--precision", choices=PRECISIONS,
                    help="matmul precision (auto: bf16 where the hardware has it, else fp32)"
                         + FROM_PRESET)
@@ -372,8 +374,11 @@ def _scene_preset(args):
     if args.width:
         field = "hidden" if hasattr(model, "hidden") else "width"
         model = dataclasses.replace(model, **{field: args.width})
-    return preset.replace(model=model, **{field: getattr(args, option)
-                                           for field, option in _TRAINING_OPTIONS.items()})
+    preset = preset.replace(model=model, **{field: getattr(args, option)
+                                             for field, option in _TRAINING_OPTIONS.items()})
+    if args.eval_every is not None:  # asked for: every one of them (no eval_share cap)
+        preset = dataclasses.replace(preset, eval_share=None)
+    return preset
 
 
 def _resumed_preset(args, checkpoint: Path, scene):

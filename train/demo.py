@@ -9,6 +9,7 @@ and says where it is.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -41,7 +42,8 @@ def run_demo(out: Path, seconds: float = DEMO_SECONDS, size: int = 100,
              target_psnr: float = DEMO_TARGET_PSNR) -> int:
     out = ensure_dir(out)
     scene = load_scene("procedural", size=size)
-    preset = get_preset("fast").replace(lr_decay=DEMO_LR_DECAY, eval_every=DEMO_EVAL_EVERY)
+    preset = dataclasses.replace(get_preset("fast"), lr_decay=DEMO_LR_DECAY,
+                                 eval_every=DEMO_EVAL_EVERY, eval_share=None)  # each one checks
     print(f"[1/3] training the fast preset (constant learning rate) on the procedural scene "
           f"({scene.n_views} views, {size}×{size}) until the held-out PSNR reaches "
           f"{target_psnr:g} dB, at most {seconds:.0f} s")

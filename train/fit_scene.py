@@ -170,6 +170,9 @@ class _Run:
     """perf_counter of the latest checkpoint."""
     empty_evaluations: int = 0
     """Evaluations in a row whose renders were all empty (COLLAPSE_EVALUATIONS)."""
+    evaluation_seconds: float = 0.0
+    """Wall time this process has spent evaluating, over `evaluations` (ScenePreset.eval_share)."""
+    evaluations: int = 0
 
     def elapsed(self) -> float:
         return self.seconds_before + time.perf_counter() - self.started
@@ -188,10 +191,23 @@ class _Run:
 
     def evaluate(self) -> tuple[float, list[float], list[RenderResult]]:
         s = self.state
+        start = time.perf_counter()
         result = evaluate(s.model, self.scene, self.test_idx, s.near, s.far, s.preset.n_samples,
                           s.preset.chunk, s.device)
         s.model.train()
+        self.evaluation_seconds += time.perf_counter() - start
+        self.evaluations += 1
         return result
+
+    def may_evaluate(self, elapsed: float) -> bool:
+        """Whether a periodic evaluation keeps evaluating within the preset's eval_share of
+        this process's wall time (the mean evaluation's cost, spent again now, counted). The
+        last evaluation of a run always runs."""
+        share = self.state.preset.eval_share
+        if share is None or self.evaluations == 0:
+            return True
+        expected = self.evaluation_seconds * (self.evaluations + 1) / self.evaluations
+        return expected <= share * (elapsed - self.seconds_before)
 
     def record(self, iteration: int, mean: float, per_view: list[float], save: bool = True):
         """Add an evaluation to the curves and (with `save`, given an out_dir) write
@@ -282,12 +298,15 @@ def train_scene(
             if not math.isfinite(loss):
                 raise UserError(f"the training loss became {loss} at iteration {iteration} "
                                 f"(try a smaller --lr); training stopped, {run.kept()}")
-            elapsed, signum = distributed.from_main(world, run.elapsed(), stop.signum or 0)
+            periodic = iteration % preset.eval_every == 0
+            now = run.elapsed()
+            elapsed, signum, periodic = distributed.from_main(
+                world, now, stop.signum or 0, periodic and run.may_evaluate(now))
             stop.signum = int(signum) or None
             _anneal_learning_rate(state, iteration, elapsed, time_budget)
             out_of_time = time_budget is not None and elapsed >= time_budget
             reached = False
-            if iteration % preset.eval_every == 0 or iteration == preset.iterations or out_of_time:
+            if periodic or iteration == preset.iterations or out_of_time:
                 renders, reached = run.evaluate_at(iteration, target_psnr, world)
             elif time.perf_counter() - run.saved_at >= checkpoint_every:
                 run.save(iteration)

@@ -29,7 +29,12 @@ class ScenePreset:
     perturb: bool = False
     """Jitter each sample inside its bin while training (evaluation is always unjittered)."""
     eval_every: int = 25
-    """Evaluate on the held-out views every this many iterations."""
+    """Evaluate on the held-out views every this many iterations..."""
+    eval_share: float | None = None
+    """...skipping an evaluation that would take the evaluating past this share of the run's
+    wall time (None: every eval_every iterations, as the handout's curve wants). Held-out
+    renders cost more as images grow: at 400 px the fast preset's took half of a 900 s run.
+    An explicit --eval-every turns the cap off."""
     precision: str = "fp32"
     """fp32, bf16 autocast for the network's matmuls, or auto: bf16 where the hardware has
     it (AMX / AVX512-BF16, a bf16 GPU), else fp32 (train.perf.resolve_precision)."""
@@ -107,7 +112,7 @@ PRESETS: dict[str, ScenePreset] = {
     # "Session 8"): more, cheaper Adam steps until the per-step overhead dominates.
     "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=1e-2,
                         n_samples=128, rays_per_batch=1024, perturb=True, eval_every=500,
-                        lr_decay=0.1, precision="auto", prune_below=1e-3),
+                        lr_decay=0.1, precision="auto", prune_below=1e-3, eval_share=0.1),
 }
 
 

@@ -38,7 +38,8 @@ OPTIONS = ["--preset", "fast", "--rays-per-batch", str(RAYS), "--samples", "32",
 def preset(iterations: int = STEPS):
     """The preset OPTIONS give the CLI."""
     return get_preset("fast").replace(iterations=iterations, rays_per_batch=RAYS, n_samples=32,
-                                      precision="fp32", perturb=False, eval_every=2)
+                                      precision="fp32", perturb=False, eval_every=2,
+                                      eval_share=None)  # as --eval-every 2 sets it
 
 
 @pytest.fixture(scope="module")

@@ -79,3 +79,40 @@ def test_metrics_json_and_the_checkpoint_share_one_schema(scene32, tmp_path):
     for key in ("test_psnr", "per_view", "iterations", "curve"):  # JSON keeps floats exactly
         assert stored[key] == on_disk[key], key
     assert [it for it, _ in on_disk["curve"]] == [0, 2] and len(on_disk["time_curve"]) == 2
+
+
+def test_periodic_evaluations_stay_within_their_share_of_the_run(scene32, monkeypatch):
+    """On a fake clock where a step takes 1 s and an evaluation 1 s: evaluating every iteration
+    would be half the run; the loop skips periodic evaluations to keep them within the preset's
+    eval_share, and still evaluates at the end. Without a share, every one runs."""
+    from train import fit_scene
+
+    clock = {"now": 0.0}
+    monkeypatch.setattr(fit_scene.time, "perf_counter", lambda: clock["now"])
+    evaluate, choose_step = fit_scene.evaluate, fit_scene.choose_step
+
+    def timed_evaluate(*args, **kwargs):
+        clock["now"] += 1.0
+        return evaluate(*args, **kwargs)
+
+    def timed_step(preset):
+        step = choose_step(preset)
+
+        def one_second(state, iteration):
+            clock["now"] += 1.0
+            return step(state, iteration)
+        return one_second
+
+    monkeypatch.setattr(fit_scene, "evaluate", timed_evaluate)
+    monkeypatch.setattr(fit_scene, "choose_step", timed_step)
+    preset = small_preset(iterations=150, eval_every=1, n_samples=8, rays_per_batch=64,
+                          eval_share=0.1)
+    result = train_scene(scene32, preset, progress=False)
+    evaluations = len(result.curve)  # the untrained model's, the periodic ones, the last
+    assert result.curve[0][0] == 0 and result.curve[-1][0] == 150
+    assert evaluations - 2 >= 5  # periodic evaluations do happen...
+    # ...at most 10 % of the wall time (+ the final one, which always runs)
+    assert evaluations - 1 <= 0.1 * result.seconds, result.curve
+    every = train_scene(scene32, small_preset(iterations=20, eval_every=1, n_samples=8,
+                                              rays_per_batch=64), progress=False)
+    assert [it for it, _ in every.curve] == list(range(21))
