@@ -44,7 +44,7 @@ def scene16():
 @pytest.mark.parametrize("name", list(STRATEGIES))
 def test_fixed_seed_run_matches_the_loop_before_the_split(scene16, name, monkeypatch):
     """The same seed gives the same losses and parameters as the old interleaved loop
-    (atol 1e-6): the split into step functions kept every random draw in its place."""
+    (tolerances below): the split into step functions kept every random draw in its place."""
     losses = []
     chosen = fit_scene.choose_step
 
@@ -56,10 +56,14 @@ def test_fixed_seed_run_matches_the_loop_before_the_split(scene16, name, monkeyp
     result = train_scene(scene16, STRATEGIES[name], progress=False)
     params = torch.cat([p.detach().reshape(-1).double() for p in result.model.parameters()])
     expected_losses, expected_psnr, expected_sum, expected_sumsq = BEFORE[name]
-    np.testing.assert_allclose(losses, expected_losses, atol=1e-6, rtol=0)
-    np.testing.assert_allclose(result.test_psnr, expected_psnr, atol=1e-5, rtol=0)
-    np.testing.assert_allclose([float(params.sum()), float(params.square().sum())],
-                               [expected_sum, expected_sumsq], atol=1e-6, rtol=0)
+    # tolerances for another CPU: its matmul kernels (AVX2 vs AVX-512) sum in another order,
+    # which moves the losses by ~1e-6 (2e-5 relative) after 6 steps, and Σ p by up to ~1e-2:
+    # Adam turns a parameter's near-zero gradient into a ±lr step whatever its size, so the
+    # order's noise flips a few of them. Another random draw moves the losses by ~1e-2.
+    np.testing.assert_allclose(losses, expected_losses, atol=0, rtol=1e-4)
+    np.testing.assert_allclose(result.test_psnr, expected_psnr, atol=0, rtol=1e-5)
+    np.testing.assert_allclose(float(params.sum()), expected_sum, atol=0.05, rtol=0)
+    np.testing.assert_allclose(float(params.square().sum()), expected_sumsq, atol=0, rtol=1e-5)
 
 
 def test_choose_step_follows_the_preset():
