@@ -70,9 +70,13 @@ def main() -> int:
         print(f"skipping: {DATA} not found")
         return 0
     print(f"# {machine()}")
-    rows = [one(int(size), args.budget, args.overwrite) for size in args.sizes.split(",")]
-    print(table(["size", "budget", "steps", "steps/s", "held-out PSNR (5 views)", "per view",
-                 "peak RSS GiB", "ONNX MiB", "nerf-view frame s (with start-up)"], rows))
+    header = ["size", "budget", "steps", "steps/s", "held-out PSNR (5 views)", "per view",
+              "peak RSS GiB", "ONNX MiB", "nerf-view frame s (with start-up)"]
+    rows = []
+    for size in args.sizes.split(","):
+        rows.append(one(int(size), args.budget, args.overwrite))
+        print(table(header, rows[-1:]), flush=True)  # each size's row as soon as it is known
+    print(table(header, rows))
     return 0
 
 
