@@ -26,7 +26,7 @@ from export.format.cli import (OneLineArgumentParser, int_list, non_negative_flo
                                non_negative_int, positive_float, positive_int)
 from export.format.errors import (UserError, check_folder_writable, check_memory,
                                  check_writable, cli_entry, ensure_dir)
-from train.data import load_scene, save_course_npz, split_views
+from train.data import load_scene, save_course_npz
 from train.images import load_image
 from train.io import write_json
 from train.procedural import make_procedural_scene
@@ -271,8 +271,8 @@ def _run_scene(args) -> int:
     if args.nproc > 1 and not distributed.launched():
         return distributed.launch_local(args.nproc, args.argv)
     # the command's modules load when it runs (module docstring: ~1 s of matplotlib)
-    from train.fit_scene import (TrainingInterrupted, check_split, train_scene,
-                                 write_scene_outputs)
+    from train.fit_scene import check_split, train_scene, write_scene_outputs
+    from train.stopping import TrainingInterrupted
 
     checkpoint = _check_run_folder(args)
     world, device = distributed.init(_resolve_device(args.device), args.timeout)

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import signal
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,6 +33,7 @@ from train.presets import ScenePreset
 from train.render import render_view
 from train.rendering import RenderResult
 from train.scene import Scene
+from train.stopping import StopSignals, TrainingInterrupted
 from train.steps import TrainState, choose_step, make_state
 
 CHECKPOINT_EVERY = 60.0
@@ -45,18 +44,6 @@ COLLAPSE_EVALUATIONS = 4
 """Stop when this many evaluations in a row (after iteration 0) render every held-out pixel
 with zero opacity: no positive density σ anywhere the views look, so no gradient reaches the
 density and the model stays the background (the course recipe's failure mode, BENCHMARKS.md)."""
-
-
-class TrainingInterrupted(Exception):
-    """SIGINT or SIGTERM arrived; the loop wrote `checkpoint` (iteration `iteration`) first."""
-
-    def __init__(self, signum: int, iteration: int, checkpoint: Path | None):
-        super().__init__(f"{signal.Signals(signum).name} at iteration {iteration}")
-        self.signum, self.iteration, self.checkpoint = signum, iteration, checkpoint
-
-    @property
-    def exit_code(self) -> int:
-        return 128 + self.signum  # what a shell reports: 130 for Ctrl-C, 143 for SIGTERM
 
 
 @dataclass
@@ -292,7 +279,7 @@ def train_scene(
         run.record(0, mean, per_view)
     bar = _progress_bar(run, preset, time_budget, progress)
     renders, iteration = [], run.start_iteration
-    with _StopSignals() as stop:
+    with StopSignals() as stop:
         for iteration in range(run.start_iteration + 1, preset.iterations + 1):
             loss = step(state, iteration)
             if not math.isfinite(loss):
@@ -351,29 +338,6 @@ def _show(bar, run: _Run, iteration: int, loss: float, time_budget: float | None
     else:
         bar.set_postfix({"it": iteration, **postfix}, refresh=False)
         bar.update(min(run.elapsed(), time_budget) - bar.n)
-
-
-class _StopSignals:
-    """While active (main thread only), SIGINT and SIGTERM set `signum` instead of killing the
-    process, so the loop can write a checkpoint first; a second one stops at once."""
-
-    signum: int | None = None
-
-    def __enter__(self) -> "_StopSignals":
-        self.previous = {}
-        if threading.current_thread() is threading.main_thread():
-            for signum in (signal.SIGINT, signal.SIGTERM):
-                self.previous[signum] = signal.signal(signum, self._handle)
-        return self
-
-    def _handle(self, signum, frame) -> None:
-        if self.signum is not None:
-            raise KeyboardInterrupt
-        self.signum = signum
-
-    def __exit__(self, *exc) -> None:
-        for signum, handler in self.previous.items():
-            signal.signal(signum, handler)
 
 
 def _start(scene: Scene, preset: ScenePreset, out_dir, holdout, device: torch.device, resume,
