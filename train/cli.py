@@ -179,6 +179,9 @@ def _add_preset_arguments(p) -> None:
     """`scene`'s options that override a field of the preset (default None: the preset's)."""
     p.add_argument("--iterations", type=positive_int, help="training steps" + FROM_PRESET)
     p.add_argument("--lr", type=positive_float, help="Adam learning rate" + FROM_PRESET)
+    p.add_argument("--lr-warmup", type=non_negative_int, metavar="STEPS",
+                   help="raise the learning rate linearly over the first STEPS steps (0: "
+                        "none; fast: 100)" + FROM_PRESET)
     p.add_argument("--samples", type=positive_int, help="samples per ray" + FROM_PRESET)
     p.add_argument("--near", type=non_negative_float,
                    help="near bound of every ray (default: from --preset, else the scene's)")
@@ -356,7 +359,8 @@ def _training_scene(args):
 
 # ScenePreset field -> the `scene` option that sets it (and its argparse name)
 _TRAINING_OPTIONS = {
-    "iterations": "iterations", "lr": "lr", "n_samples": "samples", "near": "near",
+    "iterations": "iterations", "lr": "lr", "lr_warmup": "lr_warmup", "n_samples": "samples",
+    "near": "near",
     "far": "far", "rays_per_batch": "rays_per_batch", "eval_every": "eval_every",
     "precision": "precision", "chunk": "chunk", "seed": "seed", "perturb": "perturb",
     "background_opacity": "background_opacity", "tv_weight": "tv_weight",

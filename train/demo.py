@@ -20,10 +20,13 @@ from train.data import load_scene
 from train.fit_scene import train_scene, write_scene_outputs
 from train.presets import get_preset
 
+DEMO_LR = 1e-2
 DEMO_LR_DECAY = 1.0
-"""The demo keeps the fast preset's learning rate constant. The preset anneals it 10× over the
-budget, which suits 5–15 minutes; over the demo's 2 minutes annealing freezes the grids
-half-fitted (BENCHMARKS.md, "The demo's 2-minute budget")."""
+DEMO_LR_WARMUP = 0
+"""The demo trains at a constant 1e-2 from the first step. The fast preset warms up to 2e-2 and
+anneals it to 0.3× over the budget, which suits 5–15 minutes; over the demo's 2 minutes
+annealing freezes the grids half-fitted (BENCHMARKS.md, "The demo's 2-minute budget"), and the
+demo's procedural scene (over black) does not need the warm-up that guards white backgrounds."""
 
 DEMO_TARGET_PSNR = 27.0
 """Held-out PSNR at which the demo stops training: every object of the procedural scene is
@@ -42,8 +45,9 @@ def run_demo(out: Path, seconds: float = DEMO_SECONDS, size: int = 100,
              target_psnr: float = DEMO_TARGET_PSNR) -> int:
     out = ensure_dir(out)
     scene = load_scene("procedural", size=size)
-    preset = dataclasses.replace(get_preset("fast"), lr_decay=DEMO_LR_DECAY,
-                                 eval_every=DEMO_EVAL_EVERY, eval_share=None)  # each one checks
+    preset = dataclasses.replace(get_preset("fast"), lr=DEMO_LR, lr_decay=DEMO_LR_DECAY,
+                                 lr_warmup=DEMO_LR_WARMUP, eval_every=DEMO_EVAL_EVERY,
+                                 eval_share=None)  # each evaluation checks the target
     print(f"[1/3] training the fast preset (constant learning rate) on the procedural scene "
           f"({scene.n_views} views, {size}×{size}) until the held-out PSNR reaches "
           f"{target_psnr:g} dB, at most {seconds:.0f} s")

@@ -396,16 +396,24 @@ def _resume(run: _Run, checkpoint: str | Path, preset: ScenePreset):
 
 def _anneal_learning_rate(state: TrainState, iteration: int, elapsed: float,
                           time_budget: float | None) -> None:
-    """Exponential decay from lr to lr · lr_decay over the run: its iterations or its time
-    budget, whichever is further along."""
+    """Set the rate of the step after `iteration`: `scheduled_lr` at the run's progress, its
+    iterations or its time budget, whichever is further along."""
     preset = state.preset
-    if preset.lr_decay >= 1.0:
+    if preset.lr_decay >= 1.0 and iteration >= preset.lr_warmup:
         return
     progress_fraction = iteration / preset.iterations
     if time_budget is not None:
         progress_fraction = max(progress_fraction, elapsed / time_budget)
     for group in state.optimizer.param_groups:
-        group["lr"] = preset.lr * preset.lr_decay ** min(progress_fraction, 1.0)
+        group["lr"] = scheduled_lr(preset, iteration + 1, progress_fraction)
+
+
+def scheduled_lr(preset: ScenePreset, iteration: int, progress_fraction: float) -> float:
+    """The learning rate of step `iteration` (from 1) once `progress_fraction` of the run is
+    done: a linear warm-up over the first `lr_warmup` steps, times an exponential decay from
+    lr to lr · lr_decay over the run."""
+    warmup = min(1.0, iteration / preset.lr_warmup) if preset.lr_warmup else 1.0
+    return warmup * preset.lr * preset.lr_decay ** min(max(progress_fraction, 0.0), 1.0)
 
 
 def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, torch.nn.Module]:
@@ -429,9 +437,9 @@ def _alpha(scene: Scene, index) -> np.ndarray | None:
 
 def make_optimizer(model: torch.nn.Module, preset: ScenePreset) -> torch.optim.Optimizer:
     if isinstance(model, FastField):  # grids like instant-ngp's: tiny eps, β2 0.99
-        return torch.optim.Adam(model.parameters(), lr=preset.lr, betas=(0.9, 0.99), eps=1e-15,
-                                fused=True)
-    return torch.optim.Adam(model.parameters(), lr=preset.lr)
+        return torch.optim.Adam(model.parameters(), lr=scheduled_lr(preset, 1, 0.0),
+                                betas=(0.9, 0.99), eps=1e-15, fused=True)
+    return torch.optim.Adam(model.parameters(), lr=scheduled_lr(preset, 1, 0.0))
 
 
 def _cpu(render: RenderResult) -> RenderResult:

@@ -43,6 +43,10 @@ class ScenePreset:
     seed: int = 0
     lr_decay: float = 1.0
     """Final learning rate as a fraction of `lr` (exponential decay); 1 = constant."""
+    lr_warmup: int = 0
+    """Raise the learning rate linearly from lr / lr_warmup to lr over the first this many
+    iterations (0: start at lr). Lets the fast field train at a rate that diverges when its
+    first steps take it at once (BENCHMARKS.md, "Session 9")."""
     occupancy_every: int = 16
     """Fast field: re-estimate the occupancy grid every this many iterations..."""
     occupancy_warmup: int = 256
@@ -78,6 +82,7 @@ class ScenePreset:
             "--eval-every": self.eval_every >= 1,
             "--chunk": self.chunk >= 1,
             "--rays-per-batch": self.rays_per_batch is None or self.rays_per_batch >= 1,
+            "--lr-warmup": self.lr_warmup >= 0,
         }
         for option, ok in checks.items():
             if not ok:
@@ -109,10 +114,13 @@ PRESETS: dict[str, ScenePreset] = {
     # per step across all images, 128 jittered samples of which only those in occupied cells
     # (visual hull ∧ density) reach the network. Meant to be run with --time-budget: in a fixed
     # time, 1024 rays a step beat 4096, 2048 and 512 on the official test views (BENCHMARKS.md,
-    # "Session 8"): more, cheaper Adam steps until the per-step overhead dominates.
-    "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=1e-2,
+    # "Session 8"): more, cheaper Adam steps until the per-step overhead dominates. lr 2e-2
+    # decaying to 0.3× after a 100-step warm-up beat 1e-2 → 0.1× there (session 9); without the
+    # warm-up the first steps over a white background can turn every colour black for good.
+    "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=2e-2,
                         n_samples=128, rays_per_batch=1024, perturb=True, eval_every=500,
-                        lr_decay=0.1, precision="auto", prune_below=1e-3, eval_share=0.1),
+                        lr_decay=0.3, lr_warmup=100, precision="auto", prune_below=1e-3,
+                        eval_share=0.1),
 }
 
 

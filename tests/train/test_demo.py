@@ -4,8 +4,7 @@ import numpy as np
 from PIL import Image
 
 from train.checkpoint import load_checkpoint
-from train.demo import DEMO_LR_DECAY, run_demo
-from train.presets import get_preset
+from train.demo import DEMO_LR, DEMO_LR_DECAY, DEMO_LR_WARMUP, run_demo
 
 
 def test_demo_trains_exports_and_writes_a_turntable(tmp_path, capsys):
@@ -21,4 +20,5 @@ def test_demo_trains_exports_and_writes_a_turntable(tmp_path, capsys):
     # the fast preset, but a 2-minute budget is too short to anneal its learning rate
     config = load_checkpoint(out / "checkpoint.pt")["render_config"]["train_config"]
     assert config["lr_decay"] == DEMO_LR_DECAY == 1.0
-    assert config["lr"] == get_preset("fast").lr and config["name"] == "fast"
+    assert config["lr"] == DEMO_LR == 1e-2 and config["lr_warmup"] == DEMO_LR_WARMUP == 0
+    assert config["name"] == "fast"
