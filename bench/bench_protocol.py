@@ -121,12 +121,15 @@ def plot(curves: dict[str, list], path: Path) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sizes", default="100")
-    p.add_argument("--backgrounds", default="white")
-    p.add_argument("--budgets", default="300")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--sizes", default="100", help="training and test widths, comma-separated "
+                   "(default: 100)")
+    p.add_argument("--backgrounds", default="white",
+                   help="white, black, random, comma-separated (default: white)")
+    p.add_argument("--budgets", default="300",
+                   help="training seconds per run, comma-separated (default: 300)")
+    p.add_argument("--overwrite", action="store_true", help="replace earlier runs' folders")
     p.add_argument("--snapshot-every", type=float, default=60.0,
-                   help="seconds between the checkpoints scored on the test views")
+                   help="seconds between the checkpoints scored on the test views (default: 60)")
     p.add_argument("--plot", type=Path, default=None, help="write PSNR/SSIM vs time here")
     p.add_argument("--train-args", default="",
                    help="extra `nerf-train scene` options for every run, e.g. '--tv-weight 0.1'")
