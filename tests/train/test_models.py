@@ -54,8 +54,8 @@ def test_skip_feeds_layer_6():
 
 
 def test_sigma_has_no_activation_and_rgb_is_sigmoid():
+    torch.manual_seed(0)  # before the model: its initial weights must not depend on test order
     model = NerfMLP(NerfConfig(width=32, color_width=16))
-    torch.manual_seed(0)
     rgb, sigma = model(torch.randn(2000, 63) * 3, torch.randn(2000, 27))
     assert (sigma < 0).any(), "raw σ must be able to go negative (ReLU is in compositing)"
     assert (rgb > 0).all() and (rgb < 1).all()
