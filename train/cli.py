@@ -175,13 +175,20 @@ def _add_scene_parser(sub) -> None:
     _add_scene_run_arguments(p)
 
 
+def _per_preset(field: str) -> str:
+    """"course 0.0005, fast 0.02": a preset field's value in each preset, for --help."""
+    return ", ".join(f"{name} {getattr(preset, field):g}"
+                     for name, preset in sorted(PRESETS.items()))
+
+
 def _add_preset_arguments(p) -> None:
     """`scene`'s options that override a field of the preset (default None: the preset's)."""
     p.add_argument("--iterations", type=positive_int, help="training steps" + FROM_PRESET)
-    p.add_argument("--lr", type=positive_float, help="Adam learning rate" + FROM_PRESET)
+    p.add_argument("--lr", type=positive_float,
+                   help="Adam learning rate (default: from --preset: " + _per_preset("lr") + ")")
     p.add_argument("--lr-warmup", type=non_negative_int, metavar="STEPS",
-                   help="raise the learning rate linearly over the first STEPS steps (0: "
-                        "none; fast: 100)" + FROM_PRESET)
+                   help="raise the learning rate linearly over the first STEPS steps, 0 for "
+                        "none (default: from --preset: " + _per_preset("lr_warmup") + ")")
     p.add_argument("--samples", type=positive_int, help="samples per ray" + FROM_PRESET)
     p.add_argument("--near", type=non_negative_float,
                    help="near bound of every ray (default: from --preset, else the scene's)")

@@ -9,6 +9,7 @@ from PIL import Image
 
 from train.checkpoint import load_checkpoint
 from train.cli import build_parser
+from train.presets import PRESETS
 
 
 def _cli(*args):
@@ -162,7 +163,12 @@ def test_help_shows_every_default_and_that_scene_flags_default_to_the_preset():
     assert "training steps (default: 10000)" in image
     assert "(default: 5670)" in image
     scene = {a.dest: a for a in commands["scene"]._actions}
-    for dest in ("iterations", "lr", "samples", "near", "far", "rays_per_batch", "eval_every",
+    text = " ".join(commands["scene"].format_help().split())
+    for field in ("lr", "lr_warmup"):  # each preset's real value, not only "from --preset"
+        values = ", ".join(f"{n} {getattr(p, field):g}" for n, p in sorted(PRESETS.items()))
+        assert f"(default: from --preset: {values})" in text, field
+    assert "course 0.0005, fast 0.02" in text and "course 0, fast 100" in text
+    for dest in ("iterations", "lr", "lr_warmup", "samples", "near", "far", "rays_per_batch", "eval_every",
                  "precision", "chunk", "width", "background_opacity", "pixel_jitter",
                  "tv_weight", "seed", "perturb"):
         assert scene[dest].default is None and "(default: from --preset" in scene[dest].help, dest
