@@ -367,8 +367,7 @@ def _training_scene(args):
 # ScenePreset field -> the `scene` option that sets it (and its argparse name)
 _TRAINING_OPTIONS = {
     "iterations": "iterations", "lr": "lr", "lr_warmup": "lr_warmup", "n_samples": "samples",
-    "near": "near",
-    "far": "far", "rays_per_batch": "rays_per_batch", "eval_every": "eval_every",
+    "near": "near", "far": "far", "rays_per_batch": "rays_per_batch", "eval_every": "eval_every",
     "precision": "precision", "chunk": "chunk", "seed": "seed", "perturb": "perturb",
     "background_opacity": "background_opacity", "tv_weight": "tv_weight",
     "pixel_jitter": "pixel_jitter", "random_background": "random_background",
