@@ -178,14 +178,19 @@ def _add_scene_parser(sub) -> None:
 def _per_preset(field: str) -> str:
     """"course 0.0005, fast 0.02": a preset field's value in each preset, for --help."""
     return ", ".join(f"{name} {getattr(preset, field):g}"
-                     for name, preset in sorted(PRESETS.items()))
+                     for name, preset in sorted(PRESETS.items())
+                     if getattr(preset, field) is not None)
 
 
 def _add_preset_arguments(p) -> None:
     """`scene`'s options that override a field of the preset (default None: the preset's)."""
     p.add_argument("--iterations", type=positive_int, help="training steps" + FROM_PRESET)
     p.add_argument("--lr", type=positive_float,
-                   help="Adam learning rate (default: from --preset: " + _per_preset("lr") + ")")
+                   help="Adam learning rate; the fast field's grids' (default: from --preset: "
+                        + _per_preset("lr") + ")")
+    p.add_argument("--network-lr", type=positive_float,
+                   help="the fast field's MLPs' learning rate (default: from --preset: "
+                        + _per_preset("network_lr") + ")")
     p.add_argument("--lr-warmup", type=non_negative_int, metavar="STEPS",
                    help="raise the learning rate linearly over the first STEPS steps, 0 for "
                         "none (default: from --preset: " + _per_preset("lr_warmup") + ")")
@@ -366,8 +371,8 @@ def _training_scene(args):
 
 # ScenePreset field -> the `scene` option that sets it (and its argparse name)
 _TRAINING_OPTIONS = {
-    "iterations": "iterations", "lr": "lr", "lr_warmup": "lr_warmup", "n_samples": "samples",
-    "near": "near", "far": "far", "rays_per_batch": "rays_per_batch", "eval_every": "eval_every",
+    "iterations": "iterations", "lr": "lr", "network_lr": "network_lr",
+    "lr_warmup": "lr_warmup", "n_samples": "samples", "near": "near", "far": "far", "rays_per_batch": "rays_per_batch", "eval_every": "eval_every",
     "precision": "precision", "chunk": "chunk", "seed": "seed", "perturb": "perturb",
     "background_opacity": "background_opacity", "tv_weight": "tv_weight",
     "pixel_jitter": "pixel_jitter", "random_background": "random_background",

@@ -23,8 +23,10 @@ from train.presets import get_preset
 DEMO_LR = 1e-2
 DEMO_LR_DECAY = 1.0
 DEMO_LR_WARMUP = 0
-"""The demo trains at a constant 1e-2 from the first step. The fast preset warms up to 2e-2 and
-anneals it to 0.3× over the budget, which suits 5–15 minutes; over the demo's 2 minutes
+DEMO_NETWORK_LR = None
+"""The demo trains grids and MLPs at one constant 1e-2 from the first step. The fast preset
+warms up to its two rates and anneals them to 0.3× over the budget, which suits 5–15 minutes;
+over the demo's 2 minutes
 annealing freezes the grids half-fitted (BENCHMARKS.md, "The demo's 2-minute budget"), and the
 demo's procedural scene (over black) does not need the warm-up that guards white backgrounds."""
 
@@ -46,7 +48,8 @@ def run_demo(out: Path, seconds: float = DEMO_SECONDS, size: int = 100,
     out = ensure_dir(out)
     scene = load_scene("procedural", size=size)
     preset = dataclasses.replace(get_preset("fast"), lr=DEMO_LR, lr_decay=DEMO_LR_DECAY,
-                                 lr_warmup=DEMO_LR_WARMUP, eval_every=DEMO_EVAL_EVERY,
+                                 lr_warmup=DEMO_LR_WARMUP, network_lr=DEMO_NETWORK_LR,
+                                 eval_every=DEMO_EVAL_EVERY,
                                  eval_share=None)  # each evaluation checks the target
     print(f"[1/3] training the fast preset (constant learning rate) on the procedural scene "
           f"({scene.n_views} views, {size}×{size}) until the held-out PSNR reaches "

@@ -384,7 +384,7 @@ def _resume(run: _Run, checkpoint: str | Path, preset: ScenePreset):
     model = build_model(payload, checkpoint).train()
     optimizer = make_optimizer(model, preset)
     if payload.get("optimizer"):
-        optimizer.load_state_dict(payload["optimizer"])
+        optimizer.load_state_dict(_regrouped(payload["optimizer"], optimizer))
     metrics = payload["metrics"]
     run.start_iteration = int(payload["iteration"])
     run.curve = [tuple(c) for c in metrics.get("curve", [])]
@@ -392,6 +392,21 @@ def _resume(run: _Run, checkpoint: str | Path, preset: ScenePreset):
     run.seconds_before = float(metrics.get("seconds", 0.0))
     run.last = (float(metrics.get("test_psnr", float("nan"))), list(metrics.get("per_view", [])))
     return model, optimizer
+
+
+def _regrouped(saved: dict, optimizer: torch.optim.Optimizer) -> dict:
+    """An optimiser state saved in one parameter group (a fast-field checkpoint from before
+    its grids and MLPs had their own rates), split like `optimizer`'s groups; others as
+    saved. Both list the parameters in model.parameters() order, so the moments carry over."""
+    groups = optimizer.param_groups
+    if len(saved["param_groups"]) != 1 or len(groups) == 1:
+        return saved
+    ids, split = saved["param_groups"][0]["params"], []
+    for group in groups:
+        split.append({**saved["param_groups"][0], "name": group["name"],
+                      "params": ids[:len(group["params"])]})
+        ids = ids[len(group["params"]):]
+    return {**saved, "param_groups": split}
 
 
 def _anneal_learning_rate(state: TrainState, iteration: int, elapsed: float,
@@ -405,15 +420,19 @@ def _anneal_learning_rate(state: TrainState, iteration: int, elapsed: float,
     if time_budget is not None:
         progress_fraction = max(progress_fraction, elapsed / time_budget)
     for group in state.optimizer.param_groups:
-        group["lr"] = scheduled_lr(preset, iteration + 1, progress_fraction)
+        group["lr"] = scheduled_lr(preset, iteration + 1, progress_fraction,
+                                   group.get("name", "all"))
 
 
-def scheduled_lr(preset: ScenePreset, iteration: int, progress_fraction: float) -> float:
+def scheduled_lr(preset: ScenePreset, iteration: int, progress_fraction: float,
+                 group: str = "all") -> float:
     """The learning rate of step `iteration` (from 1) once `progress_fraction` of the run is
-    done: a linear warm-up over the first `lr_warmup` steps, times an exponential decay from
-    lr to lr · lr_decay over the run."""
+    done, for the optimiser's parameter `group` ("networks": the fast field's MLPs, at
+    `network_lr`; else `lr`): a linear warm-up over the first `lr_warmup` steps, times an
+    exponential decay to lr_decay× over the run."""
+    base = preset.network_lr if group == "networks" and preset.network_lr else preset.lr
     warmup = min(1.0, iteration / preset.lr_warmup) if preset.lr_warmup else 1.0
-    return warmup * preset.lr * preset.lr_decay ** min(max(progress_fraction, 0.0), 1.0)
+    return warmup * base * preset.lr_decay ** min(max(progress_fraction, 0.0), 1.0)
 
 
 def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, torch.nn.Module]:
@@ -436,10 +455,17 @@ def _alpha(scene: Scene, index) -> np.ndarray | None:
 
 
 def make_optimizer(model: torch.nn.Module, preset: ScenePreset) -> torch.optim.Optimizer:
+    """Adam at the schedule's first rate. The fast field's parameters in two named groups, its
+    grids ("grids", at lr) and its MLPs ("networks", at network_lr), in the order of
+    model.parameters(); everything else in one group ("all")."""
     if isinstance(model, FastField):  # grids like instant-ngp's: tiny eps, β2 0.99
-        return torch.optim.Adam(model.parameters(), lr=scheduled_lr(preset, 1, 0.0),
-                                betas=(0.9, 0.99), eps=1e-15, fused=True)
-    return torch.optim.Adam(model.parameters(), lr=scheduled_lr(preset, 1, 0.0))
+        grids = list(model.grids.parameters())
+        networks = [q for name, q in model.named_parameters() if not name.startswith("grids.")]
+        groups = [{"params": params, "name": name, "lr": scheduled_lr(preset, 1, 0.0, name)}
+                  for name, params in (("grids", grids), ("networks", networks))]
+        return torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15, fused=True)
+    return torch.optim.Adam([{"params": list(model.parameters()), "name": "all"}],
+                            lr=scheduled_lr(preset, 1, 0.0))
 
 
 def _cpu(render: RenderResult) -> RenderResult:

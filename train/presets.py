@@ -17,6 +17,10 @@ class ScenePreset:
     """The network (the handout's Figure 4 MLP by default)."""
     iterations: int = 3000
     lr: float = 5e-4
+    """Adam's learning rate (the fast field: of its grids; see network_lr)."""
+    network_lr: float | None = None
+    """Fast field: the learning rate of its MLPs, while the grids take `lr` (None: `lr` for
+    both). Warm-up and decay scale both alike."""
     n_samples: int = 64
     """Samples per ray, stratified between near and far."""
     near: float | None = None
@@ -83,6 +87,7 @@ class ScenePreset:
             "--chunk": self.chunk >= 1,
             "--rays-per-batch": self.rays_per_batch is None or self.rays_per_batch >= 1,
             "--lr-warmup": self.lr_warmup >= 0,
+            "--network-lr": self.network_lr is None or self.network_lr > 0,
         }
         for option, ok in checks.items():
             if not ok:
@@ -92,6 +97,9 @@ class ScenePreset:
         if self.kind == "fast" and self.rays_per_batch is None:
             raise ValueError(f"--rays-per-batch: preset {self.name!r} trains the fast field, "
                              f"which needs ray batches (whole images are the MLP's recipe)")
+        if self.kind != "fast" and self.network_lr is not None:
+            raise ValueError(f"--network-lr: preset {self.name!r} trains one MLP; only the "
+                             f"fast field has grids and networks to give separate rates")
         if self.near is not None and self.far is not None and not 0 <= self.near < self.far:
             raise ValueError(f"--near/--far: need 0 <= near < far, got {self.near}, {self.far}")
 
@@ -114,13 +122,14 @@ PRESETS: dict[str, ScenePreset] = {
     # per step across all images, 128 jittered samples of which only those in occupied cells
     # (visual hull ∧ density) reach the network. Meant to be run with --time-budget: in a fixed
     # time, 1024 rays a step beat 4096, 2048 and 512 on the official test views (BENCHMARKS.md,
-    # "Session 8"): more, cheaper Adam steps until the per-step overhead dominates. lr 2e-2
-    # decaying to 0.3× after a 100-step warm-up beat 1e-2 → 0.1× there (session 9); without the
-    # warm-up the first steps over a white background can turn every colour black for good.
-    "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=2e-2,
-                        n_samples=128, rays_per_batch=1024, perturb=True, eval_every=500,
-                        lr_decay=0.3, lr_warmup=100, precision="auto", prune_below=1e-3,
-                        eval_share=0.1),
+    # "Session 8"): more, cheaper Adam steps until the per-step overhead dominates. The grids
+    # learn at 0.16 and the MLPs at 5e-3 (DVGO's split: +0.9 dB over one rate of 2e-2 there,
+    # session 10), both decaying to 0.1× after a 100-step warm-up (session 9: without it the
+    # first steps over a white background can turn every colour black for good).
+    "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=0.16,
+                        network_lr=5e-3, n_samples=128, rays_per_batch=1024, perturb=True,
+                        eval_every=500, lr_decay=0.1, lr_warmup=100, precision="auto",
+                        prune_below=1e-3, eval_share=0.1),
 }
 
 

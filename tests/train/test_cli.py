@@ -62,18 +62,20 @@ def test_cli_bad_input(tmp_path, args, message):
 
 def test_cli_fast_preset_takes_width_and_regulariser_weights(tmp_path):
     """--width sets the fast field's MLP width (its config has no `width`), and the
-    background-opacity and TV weights and pixel jitter reach the stored train config (the
-    two steps train with all of them)."""
+    background-opacity and TV weights, pixel jitter and the MLPs' learning rate reach the
+    stored train config (the two steps train with all of them)."""
     data = tmp_path / "scene.npz"
     assert _cli("make-scene", data, "--size", 16, "--views", 8).returncode == 0
     out = tmp_path / "fast"
     proc = _cli("scene", data, "--preset", "fast", "--iterations", 2, "--eval-every", 2,
                 "--rays-per-batch", 64, "--samples", 16, "--width", 16,
                 "--background-opacity", "0.5", "--tv-weight", "0.25", "--pixel-jitter",
-                "--out", out, "--quiet")
+                "--network-lr", "0.003", "--out", out, "--quiet")
     assert proc.returncode == 0, proc.stderr
     payload = load_checkpoint(out / "checkpoint.pt")
     assert payload["model_config"]["hidden"] == 16
+    assert payload["render_config"]["train_config"]["network_lr"] == 0.003
+    assert [g["name"] for g in payload["optimizer"]["param_groups"]] == ["grids", "networks"]
     assert payload["render_config"]["train_config"]["background_opacity"] == 0.5
     assert payload["render_config"]["train_config"]["tv_weight"] == 0.25
     assert payload["render_config"]["train_config"]["pixel_jitter"] is True
@@ -164,11 +166,13 @@ def test_help_shows_every_default_and_that_scene_flags_default_to_the_preset():
     assert "(default: 5670)" in image
     scene = {a.dest: a for a in commands["scene"]._actions}
     text = " ".join(commands["scene"].format_help().split())
-    for field in ("lr", "lr_warmup"):  # each preset's real value, not only "from --preset"
-        values = ", ".join(f"{n} {getattr(p, field):g}" for n, p in sorted(PRESETS.items()))
+    for field in ("lr", "lr_warmup", "network_lr"):  # each preset's value, not "from --preset"
+        values = ", ".join(f"{n} {getattr(p, field):g}" for n, p in sorted(PRESETS.items())
+                           if getattr(p, field) is not None)
         assert f"(default: from --preset: {values})" in text, field
-    assert "course 0.0005, fast 0.02" in text and "course 0, fast 100" in text
-    for dest in ("iterations", "lr", "lr_warmup", "samples", "near", "far", "rays_per_batch", "eval_every",
+    assert "course 0.0005, fast 0.16" in text and "course 0, fast 100" in text
+    assert "(default: from --preset: fast 0.005)" in text  # course has no separate MLPs
+    for dest in ("iterations", "lr", "network_lr", "lr_warmup", "samples", "near", "far", "rays_per_batch", "eval_every",
                  "precision", "chunk", "width", "background_opacity", "pixel_jitter",
                  "tv_weight", "seed", "perturb"):
         assert scene[dest].default is None and "(default: from --preset" in scene[dest].help, dest

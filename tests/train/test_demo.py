@@ -4,7 +4,7 @@ import numpy as np
 from PIL import Image
 
 from train.checkpoint import load_checkpoint
-from train.demo import DEMO_LR, DEMO_LR_DECAY, DEMO_LR_WARMUP, run_demo
+from train.demo import DEMO_LR, DEMO_LR_DECAY, DEMO_LR_WARMUP, DEMO_NETWORK_LR, run_demo
 
 
 def test_demo_trains_exports_and_writes_a_turntable(tmp_path, capsys):
@@ -21,4 +21,5 @@ def test_demo_trains_exports_and_writes_a_turntable(tmp_path, capsys):
     config = load_checkpoint(out / "checkpoint.pt")["render_config"]["train_config"]
     assert config["lr_decay"] == DEMO_LR_DECAY == 1.0
     assert config["lr"] == DEMO_LR == 1e-2 and config["lr_warmup"] == DEMO_LR_WARMUP == 0
+    assert config["network_lr"] is DEMO_NETWORK_LR is None  # the grids' rate for the MLPs too
     assert config["name"] == "fast"

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -13,11 +15,12 @@ from train.steps import (choose_step, fast_field_step, make_state, ray_batch_ste
 
 NERF = ScenePreset(name="t", model=NerfConfig(width=32, color_width=16), iterations=6, lr=5e-3,
                    n_samples=12, perturb=True, eval_every=3, seed=3)
-FAST = get_preset("fast").replace(
+FAST = dataclasses.replace(get_preset("fast").replace(
     model=FastConfig(resolutions=(8, 12), hidden=16, occupancy_resolution=16), iterations=6,
     n_samples=16, rays_per_batch=256, eval_every=3, precision="fp32", occupancy_warmup=2,
     occupancy_every=2, background_opacity=0.1, tv_weight=0.01, tv_cells=64, pixel_jitter=True,
-    seed=3, lr=1e-2, lr_decay=0.1, lr_warmup=0)  # the schedule the values below were made with
+    seed=3, lr=1e-2, lr_decay=0.1, lr_warmup=0), network_lr=None)  # the schedule the values
+# below were made with: one rate for the grids and the MLPs
 STRATEGIES = {"whole": NERF, "rays": NERF.replace(rays_per_batch=128), "fast": FAST}
 
 # Computed once with the training loop as it was before the step functions (one 165-line
