@@ -79,7 +79,8 @@ def fast_seconds_per_iteration(scene, steps: int) -> float:
     """Mean s/it of the first `steps` fast-preset iterations from a fresh model (the dearest
     phase: the occupancy grid is still the whole visual hull), after 3 warm-up steps."""
     from train.fast import render_rays
-    from train.fit_scene import make_model, make_optimizer
+    from train.fit_scene import make_model
+    from train.optim import make_optimizer
     from train.hull import carve_occupancy, foreground_mask
     from train.perf import autocast, tune_allocator
     from train.presets import get_preset

@@ -1,8 +1,9 @@
 """Fitting a 3D scene (handout §2.6): the training loop, held-out evaluation and outputs.
 
 `train_scene` is one loop over the preset's step function (`train.steps`: one per strategy);
-around it, small helpers resume a run, anneal the learning rate and evaluate on the held-out
-views. `scene_metrics` is the one place the metrics (metrics.json, checkpoint.pt) are built.
+around it, small helpers resume a run and evaluate on the held-out views (the optimiser and
+its learning-rate schedule: `train.optim`). `scene_metrics` is the one place the metrics
+(metrics.json, checkpoint.pt) are built.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from train.fast import FastField
 from train.hull import carve_occupancy, fit_box_to_hull
 from train.io import write_json
 from train.models import NerfMLP
+from train.optim import anneal_learning_rate, make_optimizer, regrouped
 from train.perf import tune_allocator
 from train.plots import plot_all_poses, plot_psnr_curves, save_figure, side_by_side
 from train.presets import ScenePreset
@@ -290,7 +292,7 @@ def train_scene(
             elapsed, signum, periodic = distributed.from_main(
                 world, now, stop.signum or 0, periodic and run.may_evaluate(now))
             stop.signum = int(signum) or None
-            _anneal_learning_rate(state, iteration, elapsed, time_budget)
+            anneal_learning_rate(state, iteration, elapsed, time_budget)
             out_of_time = time_budget is not None and elapsed >= time_budget
             reached = False
             if periodic or iteration == preset.iterations or out_of_time:
@@ -384,7 +386,7 @@ def _resume(run: _Run, checkpoint: str | Path, preset: ScenePreset):
     model = build_model(payload, checkpoint).train()
     optimizer = make_optimizer(model, preset)
     if payload.get("optimizer"):
-        optimizer.load_state_dict(_regrouped(payload["optimizer"], optimizer))
+        optimizer.load_state_dict(regrouped(payload["optimizer"], optimizer))
     metrics = payload["metrics"]
     run.start_iteration = int(payload["iteration"])
     run.curve = [tuple(c) for c in metrics.get("curve", [])]
@@ -392,47 +394,6 @@ def _resume(run: _Run, checkpoint: str | Path, preset: ScenePreset):
     run.seconds_before = float(metrics.get("seconds", 0.0))
     run.last = (float(metrics.get("test_psnr", float("nan"))), list(metrics.get("per_view", [])))
     return model, optimizer
-
-
-def _regrouped(saved: dict, optimizer: torch.optim.Optimizer) -> dict:
-    """An optimiser state saved in one parameter group (a fast-field checkpoint from before
-    its grids and MLPs had their own rates), split like `optimizer`'s groups; others as
-    saved. Both list the parameters in model.parameters() order, so the moments carry over."""
-    groups = optimizer.param_groups
-    if len(saved["param_groups"]) != 1 or len(groups) == 1:
-        return saved
-    ids, split = saved["param_groups"][0]["params"], []
-    for group in groups:
-        split.append({**saved["param_groups"][0], "name": group["name"],
-                      "params": ids[:len(group["params"])]})
-        ids = ids[len(group["params"]):]
-    return {**saved, "param_groups": split}
-
-
-def _anneal_learning_rate(state: TrainState, iteration: int, elapsed: float,
-                          time_budget: float | None) -> None:
-    """Set the rate of the step after `iteration`: `scheduled_lr` at the run's progress, its
-    iterations or its time budget, whichever is further along."""
-    preset = state.preset
-    if preset.lr_decay >= 1.0 and iteration >= preset.lr_warmup:
-        return
-    progress_fraction = iteration / preset.iterations
-    if time_budget is not None:
-        progress_fraction = max(progress_fraction, elapsed / time_budget)
-    for group in state.optimizer.param_groups:
-        group["lr"] = scheduled_lr(preset, iteration + 1, progress_fraction,
-                                   group.get("name", "all"))
-
-
-def scheduled_lr(preset: ScenePreset, iteration: int, progress_fraction: float,
-                 group: str = "all") -> float:
-    """The learning rate of step `iteration` (from 1) once `progress_fraction` of the run is
-    done, for the optimiser's parameter `group` ("networks": the fast field's MLPs, at
-    `network_lr`; else `lr`): a linear warm-up over the first `lr_warmup` steps, times an
-    exponential decay to lr_decay× over the run."""
-    base = preset.network_lr if group == "networks" and preset.network_lr else preset.lr
-    warmup = min(1.0, iteration / preset.lr_warmup) if preset.lr_warmup else 1.0
-    return warmup * base * preset.lr_decay ** min(max(progress_fraction, 0.0), 1.0)
 
 
 def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, torch.nn.Module]:
@@ -453,19 +414,6 @@ def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, 
 def _alpha(scene: Scene, index) -> np.ndarray | None:
     return None if scene.alpha is None else scene.alpha[index]
 
-
-def make_optimizer(model: torch.nn.Module, preset: ScenePreset) -> torch.optim.Optimizer:
-    """Adam at the schedule's first rate. The fast field's parameters in two named groups, its
-    grids ("grids", at lr) and its MLPs ("networks", at network_lr), in the order of
-    model.parameters(); everything else in one group ("all")."""
-    if isinstance(model, FastField):  # grids like instant-ngp's: tiny eps, β2 0.99
-        grids = list(model.grids.parameters())
-        networks = [q for name, q in model.named_parameters() if not name.startswith("grids.")]
-        groups = [{"params": params, "name": name, "lr": scheduled_lr(preset, 1, 0.0, name)}
-                  for name, params in (("grids", grids), ("networks", networks))]
-        return torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15, fused=True)
-    return torch.optim.Adam([{"params": list(model.parameters()), "name": "all"}],
-                            lr=scheduled_lr(preset, 1, 0.0))
 
 
 def _cpu(render: RenderResult) -> RenderResult:

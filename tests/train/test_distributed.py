@@ -22,7 +22,8 @@ from train import distributed
 from train.checkpoint import build_model, load_checkpoint
 from train.data import load_scene, save_course_npz
 from train.distributed import SINGLE, World
-from train.fit_scene import _anneal_learning_rate, _start, train_scene
+from train.fit_scene import _start, train_scene
+from train.optim import anneal_learning_rate
 from train.presets import get_preset
 from train.procedural import make_procedural_scene
 from train.steps import choose_step
@@ -65,7 +66,7 @@ def reference(scene_file: Path, resume: Path, iterations: int, ranks: int):
     step = choose_step(state.preset)
     for iteration in range(run.start_iteration + 1, iterations + 1):
         step(state, iteration)
-        _anneal_learning_rate(state, iteration, 0.0, None)
+        anneal_learning_rate(state, iteration, 0.0, None)
     return state.model
 
 

@@ -5,8 +5,9 @@ import math
 import pytest
 import torch
 
-from train.fit_scene import make_optimizer, scheduled_lr, train_scene
 from train.data import load_scene
+from train.fit_scene import train_scene
+from train.optim import make_optimizer, scheduled_lr
 from train.presets import get_preset
 
 
@@ -80,13 +81,13 @@ def test_a_one_group_optimiser_state_resumes_split_into_grids_and_networks():
     """A fast-field checkpoint saved before the two groups: its Adam moments land on the same
     parameters."""
     from train.fast import FastConfig, FastField
-    from train.fit_scene import _regrouped
+    from train.optim import regrouped
     model = FastField(FastConfig(resolutions=(4, 6), occupancy_resolution=4))
     old = torch.optim.Adam(model.parameters(), lr=1e-2)
     sum(q.square().sum() for q in model.parameters()).backward()
     old.step()
     new = make_optimizer(model, get_preset("fast"))
-    new.load_state_dict(_regrouped(old.state_dict(), new))
+    new.load_state_dict(regrouped(old.state_dict(), new))
     assert [g["name"] for g in new.param_groups] == ["grids", "networks"]
     for q in model.parameters():
         torch.testing.assert_close(new.state[q]["exp_avg"], old.state[q]["exp_avg"],

@@ -9,6 +9,7 @@ from train.data import load_scene
 from train.fast import FastConfig
 from train.fit_scene import train_scene
 from train.models import NerfConfig
+from train.optim import make_optimizer
 from train.presets import ScenePreset, get_preset
 from train.steps import (choose_step, fast_field_step, make_state, ray_batch_step,
                          whole_image_step, _fast_ray_pool)
@@ -79,7 +80,7 @@ def _state(scene, preset):
     _, model = fit_scene.make_model(preset, scene)
     generator = torch.Generator().manual_seed(0)
     return make_state(scene, np.arange(scene.n_views), model,
-                      fit_scene.make_optimizer(model, preset), preset, generator,
+                      make_optimizer(model, preset), preset, generator,
                       torch.device("cpu"), scene.near, scene.far)
 
 
