@@ -176,7 +176,8 @@ def _add_scene_parser(sub) -> None:
 
 
 def _per_preset(field: str) -> str:
-    """"course 0.0005, fast 0.02": a preset field's value in each preset, for --help."""
+    """"course 0.0005, fast 0.16": a preset field's value in each preset that sets it, for
+    --help."""
     return ", ".join(f"{name} {getattr(preset, field):g}"
                      for name, preset in sorted(PRESETS.items())
                      if getattr(preset, field) is not None)
@@ -371,8 +372,9 @@ def _training_scene(args):
 
 # ScenePreset field -> the `scene` option that sets it (and its argparse name)
 _TRAINING_OPTIONS = {
-    "iterations": "iterations", "lr": "lr", "network_lr": "network_lr",
-    "lr_warmup": "lr_warmup", "n_samples": "samples", "near": "near", "far": "far", "rays_per_batch": "rays_per_batch", "eval_every": "eval_every",
+    "iterations": "iterations", "lr": "lr", "network_lr": "network_lr", "lr_warmup": "lr_warmup",
+    "n_samples": "samples", "near": "near", "far": "far", "rays_per_batch": "rays_per_batch",
+    "eval_every": "eval_every",
     "precision": "precision", "chunk": "chunk", "seed": "seed", "perturb": "perturb",
     "background_opacity": "background_opacity", "tv_weight": "tv_weight",
     "pixel_jitter": "pixel_jitter", "random_background": "random_background",

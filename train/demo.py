@@ -25,10 +25,11 @@ DEMO_LR_DECAY = 1.0
 DEMO_LR_WARMUP = 0
 DEMO_NETWORK_LR = None
 """The demo trains grids and MLPs at one constant 1e-2 from the first step. The fast preset
-warms up to its two rates and anneals them to 0.3× over the budget, which suits 5–15 minutes;
-over the demo's 2 minutes
-annealing freezes the grids half-fitted (BENCHMARKS.md, "The demo's 2-minute budget"), and the
-demo's procedural scene (over black) does not need the warm-up that guards white backgrounds."""
+warms up to its two rates and anneals them to 0.1× over the budget, which suits 5–15 minutes;
+over the demo's 2 minutes annealing freezes the grids half-fitted (BENCHMARKS.md, "The demo's
+2-minute budget"), and the demo's procedural scene (over black) does not need the warm-up that
+guards white backgrounds. Its measured behaviour is with these values; the two rates were not
+measured on it."""
 
 DEMO_TARGET_PSNR = 27.0
 """Held-out PSNR at which the demo stops training: every object of the procedural scene is

@@ -123,7 +123,7 @@ PRESETS: dict[str, ScenePreset] = {
     # (visual hull ∧ density) reach the network. Meant to be run with --time-budget: in a fixed
     # time, 1024 rays a step beat 4096, 2048 and 512 on the official test views (BENCHMARKS.md,
     # "Session 8"): more, cheaper Adam steps until the per-step overhead dominates. The grids
-    # learn at 0.16 and the MLPs at 5e-3 (DVGO's split: +0.9 dB over one rate of 2e-2 there,
+    # learn at 0.16 and the MLPs at 5e-3 (DVGO's split: +1.0 dB over one rate of 2e-2 there,
     # session 10), both decaying to 0.1× after a 100-step warm-up (session 9: without it the
     # first steps over a white background can turn every colour black for good).
     "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=0.16,
