@@ -363,8 +363,9 @@ def _start(scene: Scene, preset: ScenePreset, out_dir, holdout, device: torch.de
                                  alpha=_alpha(scene, train_idx))
         if carved is not None and progress:
             print(f"visual hull: {100 * carved:.1f}% of the occupancy grid is occupied")
-    optimizer = make_optimizer(model, preset)
-    if resume is not None:
+    if resume is None:
+        optimizer = make_optimizer(model, preset)
+    else:
         model, optimizer = _resume(run, resume, preset)
     model.to(device).train()
     run.state = make_state(scene, train_idx, model, optimizer, preset, generator, device,

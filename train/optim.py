@@ -39,7 +39,7 @@ def scheduled_lr(preset: ScenePreset, iteration: int, progress_fraction: float,
     done, for the optimiser's parameter `group` ("networks": the fast field's MLPs, at
     `network_lr`; else `lr`): a linear warm-up over the first `lr_warmup` steps, times an
     exponential decay to lr_decay× over the run."""
-    base = preset.network_lr if group == "networks" and preset.network_lr else preset.lr
+    base = preset.lr if group != "networks" or preset.network_lr is None else preset.network_lr
     warmup = min(1.0, iteration / preset.lr_warmup) if preset.lr_warmup else 1.0
     return warmup * base * preset.lr_decay ** min(max(progress_fraction, 0.0), 1.0)
 
