@@ -18,7 +18,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import machine, table  # noqa: E402
+from bench.common import machine, show_defaults, table  # noqa: E402
 from train.data import load_scene, split_views  # noqa: E402
 from train.fit_scene import train_scene, write_scene_outputs  # noqa: E402
 from train.models import NerfMLP  # noqa: E402
@@ -63,7 +63,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the --run")
     p.add_argument("--skip-timing", action="store_true", help="only the --run")
     p.add_argument("--out", type=Path, default=Path("bench/out/course"))
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
     scene = load_scene(args.data)
     print(f"# {args.data.name}: {scene.n_views} views at {scene.W}×{scene.H}\n# {machine()}")
     rows = []

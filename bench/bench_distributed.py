@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import machine, table  # noqa: E402
+from bench.common import machine, show_defaults, table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT.parent / "shared/data/lego_100.npz"
@@ -59,7 +59,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--budget", type=float, default=300.0, help="seconds per run")
     parser.add_argument("--data", type=Path, default=DATA)
-    args = parser.parse_args()
+    args = show_defaults(parser).parse_args()
     results = [run("1x2", args.budget, args.data, nproc=1, threads=2),
                run("2x1", args.budget, args.data, nproc=2, threads=1)]
     parameters, volume = all_reduce_volume()

@@ -26,6 +26,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
+from bench.common import show_defaults  # noqa: E402
+
 RENDER_CONFIG = {  # only the metadata needs it: a lego-like camera
     "near": 0.667, "far": 2.0, "n_samples": 64, "height": 100, "width": 100,
     "intrinsics": [[138.889, 0.0, 50.0], [0.0, 138.889, 50.0], [0.0, 0.0, 1.0]],
@@ -78,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="rows per call")
     parser.add_argument("--threads", type=int, default=None,
                         help="threads for both backends (default: every usable core)")
-    args = parser.parse_args(argv)
+    args = show_defaults(parser).parse_args(argv)
     if args.repeats < 1 or min(args.chunks) < 1:
         parser.error("--repeats and --chunks must be >= 1")
 

@@ -39,7 +39,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import machine, table  # noqa: E402
+from bench.common import machine, show_defaults, table  # noqa: E402
 from train.data import split_views  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -376,7 +376,7 @@ def main() -> int:
                    default=ROOT / "bench/out/course_s1/checkpoint.pt")
     p.add_argument("--course-metrics", type=Path,
                    default=ROOT / "bench/out/course_s1/metrics.json")
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
     args.budgets = [float(b) for b in args.budgets.split(",")]
     args.bake_thresholds = [float(b) for b in args.bake_thresholds.split(",")]
     args.refine_thresholds = [float(b) for b in args.refine_thresholds.split(",")]

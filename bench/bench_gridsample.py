@@ -23,7 +23,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import table  # noqa: E402
+from bench.common import show_defaults, table  # noqa: E402
 
 RESOLUTIONS = (16, 24, 36, 54, 80, 120)
 FEATURES = 2
@@ -122,7 +122,7 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--points", type=int, default=2**18, help="points per call (default: 2^18)")
     p.add_argument("--repeats", type=int, default=5, help="best of this many (default: 5)")
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
     rng = np.random.default_rng(0)
     grids = [rng.standard_normal((1, FEATURES, r, r, r)).astype(np.float32)
              for r in RESOLUTIONS]

@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import machine, table  # noqa: E402
+from bench.common import machine, show_defaults, table  # noqa: E402
 from train.encoding import positional_encoding  # noqa: E402
 from train.fit_image import ImageFitConfig, fit_image, pixel_coordinates  # noqa: E402
 from train.images import load_image  # noqa: E402
@@ -64,7 +64,7 @@ def main() -> int:
                    help="levels to also run with the plain fp32 loop")
     p.add_argument("--no-baseline", action="store_true")
     p.add_argument("--figure", type=Path, default=Path("bench/out/starry_comparison.png"))
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
 
     target = load_image(args.image, max_side=args.max_side or None)
     H, W = target.shape[:2]

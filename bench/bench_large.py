@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine, run_python, table  # noqa: E402
+from bench.common import machine, run_python, show_defaults, table  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "lego_blender_800"
 OUT = ROOT / "bench" / "out"
@@ -65,7 +65,7 @@ def main() -> int:
     p.add_argument("--budget", type=float, default=900.0,
                    help="training seconds per size (default: 900)")
     p.add_argument("--overwrite", action="store_true", help="replace earlier runs' folders")
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
     if not DATA.is_dir():
         print(f"skipping: {DATA} not found")
         return 0

@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from PIL import Image  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402  (scikit-image's dependency)
 
-from bench.common import machine, table  # noqa: E402
+from bench.common import machine, show_defaults, table  # noqa: E402
 from export import mesh  # noqa: E402
 from export.cli import calibrate_on_training_views  # noqa: E402
 from export.format.errors import UserError  # noqa: E402
@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="also write the first mesh")
     parser.add_argument("--preview", type=Path, default=None,
                         help="write the first mesh rasterised from the first held-out view")
-    args = parser.parse_args(argv)
+    args = show_defaults(parser).parse_args(argv)
 
     model = open_model(args.model)
     metadata = model.metadata

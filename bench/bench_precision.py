@@ -21,7 +21,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine  # noqa: E402
+from bench.common import machine, show_defaults  # noqa: E402
 from train import fit_scene  # noqa: E402
 from train.data import load_scene  # noqa: E402
 from train.presets import get_preset  # noqa: E402
@@ -34,7 +34,7 @@ def main() -> int:
     p.add_argument("--warmup", type=int, default=40)
     p.add_argument("--steps", type=int, default=8, help="steps per block")
     p.add_argument("--rounds", type=int, default=3)
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
     scene = load_scene(args.data)
     preset = get_preset("fast").replace(precision="fp32", iterations=10**6, eval_every=10**9)
     run = fit_scene._start(scene, preset, None, None, torch.device("cpu"), None, False)

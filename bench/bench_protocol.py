@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from bench.common import machine, run_python, table  # noqa: E402
+from bench.common import machine, run_python, show_defaults, table  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "lego_blender_200"
 OUT = ROOT / "bench" / "out"
@@ -134,7 +134,7 @@ def main() -> int:
     p.add_argument("--train-args", default="",
                    help="extra `nerf-train scene` options for every run, e.g. '--tv-weight 0.1'")
     p.add_argument("--tag", default="", help="suffix of the run folders (for --train-args runs)")
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
     if not DATA.is_dir():
         print(f"skipping: {DATA} not found")
         return 0

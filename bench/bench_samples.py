@@ -19,7 +19,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import table  # noqa: E402
+from bench.common import show_defaults, table  # noqa: E402
 from train.checkpoint import build_model, load_checkpoint, scene_render_config  # noqa: E402
 from train.fast import render_rays  # noqa: E402
 from train.rays import get_rays  # noqa: E402
@@ -33,7 +33,7 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", help="a fast-preset checkpoint.pt")
     p.add_argument("--size", type=int, default=400, help="square frame size (default: 400)")
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
     payload = load_checkpoint(args.checkpoint)
     model = build_model(payload, args.checkpoint).eval()
     config = scene_render_config(payload, args.checkpoint)

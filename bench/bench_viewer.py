@@ -32,7 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import machine, table  # noqa: E402
+from bench.common import machine, show_defaults, table  # noqa: E402
 from export.format.runtime import open_model  # noqa: E402
 from export.onnx_export import export_checkpoint  # noqa: E402
 from train.checkpoint import build_model, load_checkpoint, save_checkpoint  # noqa: E402
@@ -150,7 +150,7 @@ def main() -> int:
                         "call per core side by side; 2 = one call on both cores)")
     p.add_argument("--torch-max-pixels", type=int, default=200 * 200,
                    help="render torch's reference only up to this many pixels")
-    args = p.parse_args()
+    args = show_defaults(p).parse_args()
     args.sizes = [int(s) for s in args.sizes.split(",")]
     args.paths = [s for s in args.paths.split(",") if s]
     models = [s for s in args.models.split(",") if s]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import subprocess
@@ -46,3 +47,16 @@ def run_python(args: list[str]) -> float:
     start = time.perf_counter()
     subprocess.run([sys.executable, *args], check=True, cwd=ROOT)
     return time.perf_counter() - start
+
+
+def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Append "(default: …)" to the help of every option that has a default and does not
+    already name one, so `--help` shows the real defaults (options without help included)."""
+    for action in parser._actions:
+        help_text = action.help or ""
+        if (not action.option_strings or action.help == argparse.SUPPRESS
+                or action.default in (None, False, argparse.SUPPRESS)
+                or "default" in help_text):
+            continue
+        action.help = f"{help_text.rstrip()} (default: %(default)s)".lstrip()
+    return parser
