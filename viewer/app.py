@@ -76,7 +76,23 @@ class AppOptions:
 
 
 @dataclass
+class ShownFrame:
+    """One frame that reached the screen (perf_counter seconds): view_at, when the view it
+    shows last changed; shown_at, when it was composited and drawn. For a full-size frame after
+    a move, shown_at − view_at is the time from the camera stopping to the refined picture."""
+
+    shown_at: float
+    view_at: float
+    size: tuple[int, int]
+    full: bool  # the full size (window × scale) of the view still current when it showed
+
+
+@dataclass
 class AppStats:
+    """What a window did, returned by run_app. moves: when each camera move began (the first
+    view change after SETTLE_SECONDS without one); timeline: every frame shown, in order
+    (bench/bench_window.py reads both: first picture after a move, refined picture after it)."""
+
     frames: int = 0
     last_size: tuple[int, int] = (0, 0)
     last_seconds: float = 0.0
@@ -84,6 +100,8 @@ class AppStats:
     errors: list[str] = field(default_factory=list)
     screenshots: list[Path] = field(default_factory=list)
     title: str = ""  # the window title when it closed
+    moves: list[float] = field(default_factory=list)
+    timeline: list[ShownFrame] = field(default_factory=list)
 
 
 @dataclass
@@ -387,6 +405,8 @@ class App:
         now = time.perf_counter()
         state = self.target.state()
         if state != self._last_state:
+            if now - self._moved_at >= SETTLE_SECONDS:
+                self.stats.moves.append(now)
             self._last_state = state
             self._moved_at = now
         # a playing path renders at the full size only: one size per frame, so each frame is
@@ -400,8 +420,8 @@ class App:
                 # back on a view that rendered: the error was another view's
                 self.error = self.failed_key = None
                 self.dirty = True
-            if self.active is not None and self.active.refine and self.active.key != self.shown.key:
-                self._cancel_active()  # the screen already has this view
+            if self.active is not None and self.active.key != self.shown.key:
+                self._cancel_active()  # the screen already has this view: the job is stale
             return
         if self.active is not None:
             if self.active.key == key:
@@ -412,7 +432,11 @@ class App:
         if key == self.failed_key:
             return
         size = key[1]
-        job = Job(key, size, refine=not moving or key == full_key, produce=self._produce(size))
+        # a frame asked for while moving is never cancelled, even at the full size (a fast
+        # model's moving frame can be): else every new cursor position would cancel the last
+        # frame, and a drag would show nothing until it stopped
+        job = Job(key, size, refine=not moving, produce=self._produce(size),
+                  view_at=self._moved_at)
         self.active = self.worker.submit(job)
 
     def _cancel_active(self) -> None:
@@ -479,6 +503,9 @@ class App:
         self.stats.frames = self.frames
         self.stats.last_size, self.stats.last_seconds = job.size, seconds
         self.stats.last_times = job.times
+        self.stats.timeline.append(ShownFrame(time.perf_counter(), job.view_at, job.size,
+                                              job.key == self._key(self.progressive.full_size(
+                                                  self.window_size))))
         self.dirty = True
         if self.options.max_frames and self.frames >= self.options.max_frames:
             self.quit = True

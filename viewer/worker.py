@@ -23,11 +23,12 @@ class Job:
 
     key: tuple
     size: tuple[int, int]  # (width, height)
-    refine: bool  # full resolution: may be cancelled when the view moves
+    refine: bool  # asked for once the view was still: cancelled when the view moves
     produce: Callable[[Callable[[], bool]], Iterator]
     id: int = 0
     cancel: threading.Event = field(default_factory=threading.Event)
     submitted: float = field(default_factory=time.perf_counter)
+    view_at: float = float("-inf")  # when the view it renders last changed (perf_counter)
     textures: tuple | None = None  # (color, depth) being filled, UI thread only
     times: StageTimes = field(default_factory=StageTimes)
 

@@ -172,6 +172,42 @@ def test_a_playing_path_shows_every_frame_once_in_order_at_its_fps(analytic_mode
     assert minimised["keyframes"] == 2 and "no size" in minimised["title"], minimised
 
 
+LATENCY = """
+import json, sys
+from bench.bench_window import latencies, script
+from export.format.runtime import open_model
+from viewer.app import AppOptions, run_app
+stats = run_app(open_model(sys.argv[1]), AppOptions(width=96, height=72),
+                script(96, 72, moves=3, steps=30))
+first, refined, sizes = latencies(stats)
+print(json.dumps({"first": first, "refined": refined, "moves": stats.moves,
+                  "timeline": [frame.__dict__ for frame in stats.timeline]}))
+"""
+
+
+def test_the_window_shows_frames_during_a_drag_and_reports_when(analytic_models, xvfb):
+    # what bench/bench_window.py measures the window's latency from; this model's moving frame
+    # is the full size (~30 ms), which once made every cursor step cancel the frame under way
+    result = subprocess.run([sys.executable, "-c", LATENCY, str(analytic_models["scene"])],
+                            capture_output=True, text=True, cwd=REPO, timeout=120,
+                            env={**os.environ, "DISPLAY": xvfb})
+    assert result.returncode == 0, result.stderr
+    seen = json.loads(result.stdout.splitlines()[-1])
+    moves, timeline = seen["moves"], seen["timeline"]
+    assert len(moves) == 4, seen  # the opening view and the script's three drags (~0.3 s each)
+    assert len(seen["first"]) == len(seen["refined"]) == 3, seen
+    for start, end in zip(moves[1:], moves[2:] + [float("inf")]):
+        frames = [f for f in timeline if start <= f["view_at"] < end]
+        last_change = max(f["view_at"] for f in frames)
+        # pictures while the camera moved, not only once it stopped
+        assert sum(f["shown_at"] < last_change for f in frames) >= 2, (start, frames)
+        # the move ends on its last view, at the full size
+        assert frames[-1]["full"] and frames[-1]["view_at"] == last_change, frames
+        assert tuple(frames[-1]["size"]) == (96, 72)
+    assert all(0 < first < 0.25 for first in seen["first"]), seen  # well inside the drag
+    assert all(0 < refined for refined in seen["refined"]), seen
+
+
 def test_an_inference_error_is_shown_not_a_crash(analytic_models, xvfb, tmp_path):
     result = window(analytic_models["broken"], xvfb, tmp_path,
                     [{"wait": "idle"}, {"key": "2"}, {"sleep": 0.1}], "--width", "64")
