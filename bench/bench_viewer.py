@@ -9,13 +9,15 @@ bench/bench_fast.py makes both); `course` is --course-checkpoint exported here (
 code path), or, without one, the handout's NerfMLP randomly initialised (timing of the exact
 path does not depend on the weights; the window path's bake does, so it says "random init").
 Paths (--paths): `exact` is RenderSettings() (what `nerf-view --headless` renders), `window`
-is RenderSettings.for_window() (baked/refined grid + early termination: what the window renders).
+is RenderSettings.for_window() (baked/refined grid + early termination: what the window renders),
+`window-int8` the same on a session quantised as `nerf-view --int8` loads it.
 Every frame is the first training pose at size × size, K the training camera's scaled
 (view_intrinsics). Torch: train.render.render_view (the reference every renderer is tested
 against) of the same view in the same process, fp32, no grad; `max |Δ|` is ours − torch over
-rgb, depth and opacity (the exact path must stay within the parity tolerance, 1e-4), and
-`× torch` is torch's time / ours. Each number is the best of --repeats after a warm-up frame;
-torch runs only up to --torch-max-pixels (its course render at 400² takes minutes).
+rgb, depth and opacity (the exact path must stay within the parity tolerance, 1e-4),
+`PSNR vs torch` the rgb's, and `× torch` is torch's time / ours. Each number is the best of
+--repeats after a warm-up frame; torch runs only up to --torch-max-pixels (its course render
+at 400² takes minutes).
 Sessions are opened as nerf-view opens a scene model (--threads).
 """
 
@@ -43,7 +45,9 @@ from viewer.headless import HeadlessRenderer  # noqa: E402
 from viewer.pipeline import RenderSettings  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "out"
-PATHS = {"exact": RenderSettings, "window": RenderSettings.for_window}
+PATHS = {"exact": (RenderSettings, "fp32"), "window": (RenderSettings.for_window, "fp32"),
+         "window-int8": (RenderSettings.for_window, "int8")}
+"""path -> (its render settings, the session's precision: nerf-view --int8 for window-int8)."""
 
 
 def random_course(folder: Path) -> tuple[Path, Path]:
@@ -84,6 +88,12 @@ def evaluated(frame) -> str:
     return "—" if value is None else f"{value:.1f}"
 
 
+def psnr_to(frame, reference) -> float:
+    """PSNR (dB) of the frame's rgb against the torch render's."""
+    mse = float(np.mean((frame.rgb - reference.rgb.numpy()) ** 2))
+    return float("inf") if mse == 0 else -10 * np.log10(mse)
+
+
 def max_difference(frame, reference) -> float:
     return max(float(np.abs(frame.rgb - reference.rgb.numpy()).max()),
                float(np.abs(frame.depth - reference.depth.numpy()).max()),
@@ -93,13 +103,19 @@ def max_difference(frame, reference) -> float:
 def bench_model(name: str, onnx_path: Path, checkpoint: Path, args, note: str = "") -> list:
     """The table rows of one model: per size, torch, then each path."""
     torch_model = build_model(load_checkpoint(checkpoint), checkpoint)
-    onnx_model = open_model(onnx_path, threads=args.threads)
-    metadata = onnx_model.metadata
+    sessions = {}  # precision -> model
+    for path in args.paths:
+        precision = PATHS[path][1]
+        if precision not in sessions:
+            sessions[precision] = open_model(onnx_path, threads=args.threads,
+                                             precision=precision)
+    metadata = next(iter(sessions.values())).metadata
     pose = np.asarray(metadata["poses"][0], np.float64)
     renderers = {}
     for path in args.paths:  # one GL context, shared
         ctx = next(iter(renderers.values())).ctx if renderers else None
-        renderers[path] = HeadlessRenderer(onnx_model, PATHS[path](), ctx=ctx)
+        settings, precision = PATHS[path]
+        renderers[path] = HeadlessRenderer(sessions[precision], settings(), ctx=ctx)
     rows = []
     try:
         for renderer in renderers.values():
@@ -114,17 +130,18 @@ def bench_model(name: str, onnx_path: Path, checkpoint: Path, args, note: str = 
                     torch_model, metadata, pose, K, size))
                 rows.append([name + note, f"{size}²", "torch render_view", "", "", "", "",
                              f"{metadata['n_samples']}", f"{1e3 * torch_seconds:.0f}",
-                             f"{1e3 * torch_cpu:.0f}", "1.00", ""])
+                             f"{1e3 * torch_cpu:.0f}", "1.00", "", ""])
             for path, renderer in renderers.items():
                 frame, seconds, cpu = best_of(args.repeats,
                                               lambda: renderer.render(pose, size, size))
                 ms = frame.times.milliseconds()
                 ratio = f"{torch_seconds / seconds:.2f}" if reference is not None else "—"
                 diff = f"{max_difference(frame, reference):.1e}" if reference is not None else "—"
+                psnr = f"{psnr_to(frame, reference):.1f}" if reference is not None else "—"
                 rows.append([name + note, f"{size}²", path, f"{ms['rays']:.0f}",
                              f"{ms['inference']:.0f}", f"{ms['upload']:.0f}",
                              f"{ms['compositing']:.0f}", evaluated(frame),
-                             f"{1e3 * seconds:.0f}", f"{1e3 * cpu:.0f}", ratio, diff])
+                             f"{1e3 * seconds:.0f}", f"{1e3 * cpu:.0f}", ratio, diff, psnr])
     finally:
         for renderer in reversed(list(renderers.values())):  # the context's owner last
             renderer.close()
@@ -134,7 +151,8 @@ def bench_model(name: str, onnx_path: Path, checkpoint: Path, args, note: str = 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--models", default="fast,course", help="comma-separated: fast, course")
-    p.add_argument("--paths", default="exact,window", help="comma-separated: exact, window")
+    p.add_argument("--paths", default="exact,window",
+                   help="comma-separated: exact, window, window-int8")
     p.add_argument("--sizes", default="100,200,400", help="square render sizes")
     p.add_argument("--repeats", type=int, default=2, help="best of this many frames")
     p.add_argument("--fast-model", type=Path, default=OUT / "lego_fast.onnx")
@@ -176,7 +194,7 @@ def main() -> int:
             rows += bench_model("course", onnx_path, checkpoint, args, note)
     print(table(["model", "size", "path", "rays ms", "inference ms", "upload ms",
                  "compositing ms", "samples/ray evaluated", "frame ms", "CPU ms", "× torch",
-                 "max |Δ| vs torch"], rows))
+                 "max |Δ| vs torch", "PSNR vs torch dB"], rows))
     return 0
 
 
