@@ -174,13 +174,14 @@ def test_a_playing_path_shows_every_frame_once_in_order_at_its_fps(analytic_mode
 
 LATENCY = """
 import json, sys
-from bench.bench_window import latencies, script
+from bench.bench_window import moves_of, script
 from export.format.runtime import open_model
 from viewer.app import AppOptions, run_app
 stats = run_app(open_model(sys.argv[1]), AppOptions(width=96, height=72),
                 script(96, 72, moves=3, steps=30))
-first, refined, sizes = latencies(stats)
-print(json.dumps({"first": first, "refined": refined, "moves": stats.moves,
+moves = moves_of(stats)
+print(json.dumps({"first": [m.first for m in moves], "refined": [m.refined for m in moves],
+                  "interrupting": [m.interrupting for m in moves], "moves": stats.moves,
                   "timeline": [frame.__dict__ for frame in stats.timeline]}))
 """
 
@@ -206,6 +207,7 @@ def test_the_window_shows_frames_during_a_drag_and_reports_when(analytic_models,
         assert tuple(frames[-1]["size"]) == (96, 72)
     assert all(0 < first < 0.25 for first in seen["first"]), seen  # well inside the drag
     assert all(0 < refined for refined in seen["refined"]), seen
+    assert seen["interrupting"] == [False] * 3, seen  # each drag waited for its refined frame
 
 
 def test_an_inference_error_is_shown_not_a_crash(analytic_models, xvfb, tmp_path):
