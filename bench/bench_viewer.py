@@ -115,7 +115,8 @@ def bench_model(name: str, onnx_path: Path, checkpoint: Path, args, note: str = 
     for path in args.paths:  # one GL context, shared
         ctx = next(iter(renderers.values())).ctx if renderers else None
         settings, precision = PATHS[path]
-        renderers[path] = HeadlessRenderer(sessions[precision], settings(), ctx=ctx)
+        given = {} if path == "exact" else {"bake_threshold": args.bake_threshold}
+        renderers[path] = HeadlessRenderer(sessions[precision], settings(**given), ctx=ctx)
     rows = []
     try:
         for renderer in renderers.values():
@@ -166,6 +167,9 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=1,
                    help="onnxruntime threads per call (nerf-view's default for scenes: 1, one "
                         "call per core side by side; 2 = one call on both cores)")
+    p.add_argument("--bake-threshold", type=float, default=None,
+                   help="the window paths' bake threshold (as nerf-view --bake-threshold; "
+                        "default: the bake's own)")
     p.add_argument("--torch-max-pixels", type=int, default=200 * 200,
                    help="render torch's reference only up to this many pixels")
     args = show_defaults(p).parse_args()

@@ -3,8 +3,9 @@ none (the course NeRF), a finer one for a model whose own grid is coarse (the fa
 
 The handout's MLP has no grid, and a 100×100 frame costs 640 000 network evaluations. Baking
 probes σ once per model on a G³ grid over the scene box (scene_center ± scene_radius from the
-metadata) and keeps the cells where any probe is non-negligible, dilated by one cell; the
-viewer then evaluates only samples in those cells (viewer/skipping.py).
+metadata) and keeps the cells where any probe is non-negligible, dilated by one cell, then
+refines that grid as below (2G)³; the viewer then evaluates only samples in those cells
+(viewer/skipping.py).
 
 The fast field exports its own 64³ grid, which is exact (its density is zero outside it) but
 conservative: the training keeps a cell while a density EMA exceeds its threshold and then
@@ -42,9 +43,12 @@ DEFAULT_RESOLUTION = 64
 DEFAULT_PROBES = 8
 DEFAULT_SIGMA_DELTA = 0.05
 """A probe counts as occupied when σ · δ (δ: the model's sample spacing; α ≈ σδ per sample)
-exceeds this (`nerf-view --bake-threshold`). Measured on the course model (BENCHMARKS.md):
-1e-4 keeps 36 % of the cells, 0.05 keeps 21 % and ~halves the frame; what it drops is thin
-fog: PSNR vs the truth changes by 0 to +0.05 dB (≥ 46 dB from the exact frame)."""
+exceeds this (`nerf-view --bake-threshold`), in both stages of a bake (64³ dilated, then its
+occupied cells at 128³). Measured on a course Lego model (BENCHMARKS.md, session 11; held-out
+PSNR 21.530 dB exact): 0.05 keeps 8.2 % of the 128³ cells, 7.7 samples a ray of 64, PSNR
+21.530 (the 64³ stage alone: 14.7 samples); 0.2 keeps 5.2 %, 5.0 samples, 21.494. What a
+threshold drops is density below it per sample, summed along a ray: a soft medium (σδ ≈ 0.1
+per sample over many samples) disappears at 0.2, so the default stays low."""
 REFINE_FACTOR = 2
 """A refined cell is 1/REFINE_FACTOR of the model's own cell per axis."""
 REFINE_SIGMA_DELTA = 0.003
@@ -151,8 +155,10 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
     path = Path(model.path)
     if refine is None:
         sigma_delta = DEFAULT_SIGMA_DELTA if sigma_delta is None else sigma_delta
-        what = f"bake:{resolution}"
-        message = f"({resolution}³ cells, {probes} probes each; once per model)"
+        fine = resolution * REFINE_FACTOR
+        what = f"bake:{resolution}+refine:{fine}"
+        message = (f"({resolution}³ cells, {probes} probes each, then the occupied ones "
+                   f"refined to {fine}³; once per model)")
     else:
         sigma_delta = REFINE_SIGMA_DELTA if sigma_delta is None else sigma_delta
         resolution = refine.grid.shape[0] * REFINE_FACTOR
@@ -169,7 +175,10 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
             return grid
     log(f"baking an occupancy grid for {path.name} {message}")
     if refine is None:
-        grid = bake_occupancy(infer, model.metadata, resolution, probes, sigma_delta)
+        # coarse and dilated first (it finds every surface), then only its occupied cells
+        # probed at twice the resolution: the fine cells hug the surfaces (BENCHMARKS.md)
+        coarse = bake_occupancy(infer, model.metadata, resolution, probes, sigma_delta)
+        grid = refine_occupancy(infer, coarse, model.metadata, probes, sigma_delta)
     else:
         grid = refine_occupancy(infer, refine, model.metadata, probes, sigma_delta)
     reasons = []

@@ -56,17 +56,20 @@ def _add_render_arguments(p) -> None:
                         "0 = off")
     p.add_argument("--bake", action=argparse.BooleanOptionalAction, default=None,
                    help="bake an occupancy grid once, cache it next to the model and skip "
-                        "empty space: for a model without one (course NeRF), or 2x finer "
-                        "inside the model's own (fast field); default: on in the window, off "
-                        "headless (exact)")
+                        "empty space: for a model without one (course NeRF: 64³, then its "
+                        "occupied cells at 128³), or 2x finer inside the model's own (fast "
+                        "field); default: on in the window, off headless (exact)")
     p.add_argument("--bake-threshold", type=positive_float, metavar="A",
                    help="baked cells count as occupied where some probe has σ·δ > A (≈ opacity "
                         f"per sample; default {DEFAULT_SIGMA_DELTA:g}, or {REFINE_SIGMA_DELTA:g} "
-                        "when refining a model's own grid; 1e-4 keeps nearly all)")
+                        "when refining a model's own grid; 1e-4 keeps nearly all; higher is "
+                        "faster and drops soft density: 0.2 takes the course Lego 400² frame "
+                        "from ~15 to ~9 s)")
     p.add_argument("--int8", action="store_true",
                    help="quantise the network's matmuls to int8 when loading (opt-in: ~2x "
-                        "faster for the course NeRF on CPU, ~10%% for the fast field, whose grid "
-                        "lookups dominate; image within 0.1 dB)")
+                        "faster for the course NeRF on a CPU with AVX-512/VNNI, ~1.15x with "
+                        "AVX2 only; ~10%% for the fast field, whose grid lookups dominate; "
+                        "image within 0.1 dB)")
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime provider: cpu (default), cuda, ...")
     p.add_argument("--threads", type=positive_int,

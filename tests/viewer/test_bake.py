@@ -48,7 +48,7 @@ class FoggyBall(Ball):
 
 
 def test_the_threshold_drops_faint_fog_and_keeps_the_ball():
-    default = bake_occupancy(FoggyBall(), METADATA, resolution=16, probes=2)  # σδ > 0.05
+    default = bake_occupancy(FoggyBall(), METADATA, resolution=16, probes=2)  # σδ > 0.2
     assert 0.05 < default.fraction < 0.35  # the ball and its dilation, not the fog
     assert bake_occupancy(FoggyBall(), METADATA, resolution=16, probes=2,
                           sigma_delta=1e-4).fraction == 1.0  # a low threshold keeps the fog
@@ -122,7 +122,24 @@ def test_a_broken_cache_is_rebaked(tmp_path, garbage):
     cache_path(model_file).write_bytes(garbage)
     ball = Ball()
     grid = cached_occupancy(StubModel(model_file), ball, resolution=8, probes=1, log=lambda m: None)
-    assert ball.calls > 0 and grid.grid.shape == (8, 8, 8)
+    assert ball.calls > 0 and grid.grid.shape == (16, 16, 16)
+
+
+def test_a_model_without_a_grid_is_baked_coarse_then_refined_at_twice_the_resolution(tmp_path):
+    model_file = tmp_path / "model.onnx"
+    model_file.write_bytes(b"model")
+    coarse = bake_occupancy(Ball(), METADATA, resolution=16, probes=4)
+    grid = cached_occupancy(StubModel(model_file), Ball(), resolution=16, probes=4,
+                            log=lambda m: None)
+    assert grid.grid.shape == (32, 32, 32)
+    within = coarse.grid.repeat(2, 0).repeat(2, 1).repeat(2, 2)
+    assert not (grid.grid & ~within).any()  # only inside the coarse (dilated) grid's cells
+    idx = np.stack(np.meshgrid(*[np.arange(32)] * 3, indexing="ij"), -1)
+    centres = ((idx + 0.5) / 32 * 2 - 1) * 0.6 + CENTER
+    half_diagonal = 1.2 / 32 * np.sqrt(3) / 2
+    assert grid.grid[np.linalg.norm(centres - CENTER, axis=-1) < BALL - half_diagonal].all()
+    # hugging the ball: well under the coarse grid's volume (its dilation, its cubes)
+    assert grid.grid.sum() < 0.5 * within.sum(), (grid.grid.sum(), within.sum())
 
 
 def _coarse_grid_with_a_cleared_half():
