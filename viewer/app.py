@@ -102,6 +102,7 @@ class AppStats:
     title: str = ""  # the window title when it closed
     moves: list[float] = field(default_factory=list)
     timeline: list[ShownFrame] = field(default_factory=list)
+    cancelled: int = 0  # refinements cancelled (by a move)
 
 
 @dataclass
@@ -227,6 +228,7 @@ class App:
         self.dirty = True
         self._last_state = None
         self._moved_at = -math.inf
+        self._dragging, self._drag_started = False, math.inf
         self._screenshots = 0
         self.worker = RenderWorker(wake=glfw.post_empty_event)
         self.worker.start()
@@ -377,7 +379,7 @@ class App:
         return (self.active is None and not self.controls.dragging
                 and self.shown is not None and self.shown.key == full)
 
-    def _produce(self, size: tuple[int, int]):
+    def _produce(self, size: tuple[int, int], refine: bool = False):
         """produce(cancelled) of a job: the blocks of the current view at size (w, h), built
         from a snapshot of the view so the worker never reads state the UI thread changes."""
         width, height = size
@@ -396,7 +398,10 @@ class App:
         pipeline = self.pipeline
         pose, K = self.path.view(height, width) or (self.camera.pose(),
                                                     pipeline.intrinsics(height, width))
-        return lambda cancelled: pipeline.blocks(pose, height, width, K)
+        # a refinement in short blocks, so a move that cancels it is seen soon (progressive)
+        rays = (self.progressive.refine_block_rays(pipeline.rays_per_block()) if refine
+                else None)
+        return lambda cancelled: pipeline.blocks(pose, height, width, K, rays_per_block=rays)
 
     def _request(self) -> None:
         """Start the frame the current view needs, if it is not on screen or under way."""
@@ -412,10 +417,22 @@ class App:
         # a playing path renders at the full size only: one size per frame, so each frame is
         # rendered once and no reduced or earlier frame's job is in flight when it moves on
         playing = self.path is not None and self.path.playing
-        moving = not playing and (self.controls.dragging or now - self._moved_at < SETTLE_SECONDS)
+        if self.controls.dragging and not self._dragging:
+            self._drag_started = now
+        self._dragging = self.controls.dragging
+        # a drag is a move once it has changed the view: pressing the button alone must not
+        # replace a refinement under way by a reduced frame of the same view
+        dragged = self.controls.dragging and self._moved_at >= self._drag_started
+        moving = not playing and (dragged or now - self._moved_at < SETTLE_SECONDS)
         key = self._key(self._render_size(moving))
         full_key = self._key(self.progressive.full_size(self.window_size))
-        if self.shown is not None and self.shown.key in (key, full_key):
+
+        def enough(job_key) -> bool:
+            # while moving, any reduced frame of this view will do: the interactive size
+            # follows the measured speed, and a pixel more or less is not worth another frame
+            return job_key in (key, full_key) or (moving and job_key[0] == key[0])
+
+        if self.shown is not None and enough(self.shown.key):
             if self.failed_key is not None and self.failed_key not in (key, full_key):
                 # back on a view that rendered: the error was another view's
                 self.error = self.failed_key = None
@@ -424,7 +441,7 @@ class App:
                 self._cancel_active()  # the screen already has this view: the job is stale
             return
         if self.active is not None:
-            if self.active.key == key:
+            if enough(self.active.key):
                 return
             if not self.active.refine:
                 return  # let the reduced frame finish: it is quick and keeps the motion visible
@@ -435,11 +452,12 @@ class App:
         # a frame asked for while moving is never cancelled, even at the full size (a fast
         # model's moving frame can be): else every new cursor position would cancel the last
         # frame, and a drag would show nothing until it stopped
-        job = Job(key, size, refine=not moving, produce=self._produce(size),
+        job = Job(key, size, refine=not moving, produce=self._produce(size, refine=not moving),
                   view_at=self._moved_at)
         self.active = self.worker.submit(job)
 
     def _cancel_active(self) -> None:
+        self.stats.cancelled += 1
         self.active.cancel.set()
         self._release_textures(self.active.textures)
         self.active = None

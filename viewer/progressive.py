@@ -3,7 +3,8 @@
 While the view changes, frames are requested at a resolution sized from the measured throughput
 so one takes about INTERACTIVE_SECONDS; once the view has been still for the window's settle time
 the full resolution (window size × scale: it follows the window, `+`/`-` choose the scale, the
-title shows it) follows. Pure: unit-tested without a window.
+title shows it) follows, in blocks short enough that a move interrupting it is soon seen.
+Pure: unit-tested without a window.
 """
 
 from __future__ import annotations
@@ -17,6 +18,11 @@ INTERACTIVE_SECONDS = 0.08
 SCALE_STEP = math.sqrt(2.0)
 """+/- change the render's pixel count by 2×."""
 MIN_SCALE = 1.0 / 32.0
+REFINE_BLOCK_SECONDS = 0.02
+"""A refinement (the full-size frame once the view is still) is rendered in blocks of about
+this many seconds: the render thread notices a cancel between blocks only, so a camera move
+that interrupts a refinement waits up to one block before its first picture."""
+MIN_BLOCK_RAYS = 256
 MIN_INTERACTIVE = 1.0 / 16.0
 """The smallest interactive frame per side, as a fraction of the full one: an 800-pixel window
 still moves at 50 pixels (a first picture within ~INTERACTIVE_SECONDS at any window size)."""
@@ -42,6 +48,14 @@ class Progressive:
             factor = math.sqrt(self.pixels_per_second * INTERACTIVE_SECONDS / (w * h))
         factor = float(np.clip(factor, MIN_INTERACTIVE, 1.0))
         return max(1, round(w * factor)), max(1, round(h * factor))
+
+    def refine_block_rays(self, default: int) -> int:
+        """Rays per block of a refinement: about REFINE_BLOCK_SECONDS of the measured
+        throughput, at most `default` (the pipeline's own), at least MIN_BLOCK_RAYS."""
+        if self.pixels_per_second is None:
+            return default
+        rays = round(self.pixels_per_second * REFINE_BLOCK_SECONDS)
+        return int(max(min(MIN_BLOCK_RAYS, default), min(rays, default)))
 
     def finer(self) -> None:
         self.scale = min(1.0, self.scale * SCALE_STEP)

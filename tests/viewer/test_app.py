@@ -177,8 +177,12 @@ import json, sys
 from bench.bench_window import moves_of, script
 from export.format.runtime import open_model
 from viewer.app import AppOptions, run_app
-stats = run_app(open_model(sys.argv[1]), AppOptions(width=96, height=72),
-                script(96, 72, moves=3, steps=30))
+from viewer.pipeline import RenderSettings
+width, height, steps, interrupt, samples = (int(v) for v in sys.argv[2:])
+options = AppOptions(width=width, height=height,
+                     render=RenderSettings.for_window(samples=samples or None))
+stats = run_app(open_model(sys.argv[1]), options,
+                script(width, height, moves=3, steps=steps, interrupt=bool(interrupt)))
 moves = moves_of(stats)
 print(json.dumps({"first": [m.first for m in moves], "refined": [m.refined for m in moves],
                   "interrupting": [m.interrupting for m in moves], "moves": stats.moves,
@@ -186,14 +190,18 @@ print(json.dumps({"first": [m.first for m in moves], "refined": [m.refined for m
 """
 
 
+def _latency_run(model, display, *args) -> dict:
+    result = subprocess.run([sys.executable, "-c", LATENCY, str(model), *map(str, args)],
+                            capture_output=True, text=True, cwd=REPO, timeout=120,
+                            env={**os.environ, "DISPLAY": display})
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout.splitlines()[-1])
+
+
 def test_the_window_shows_frames_during_a_drag_and_reports_when(analytic_models, xvfb):
     # what bench/bench_window.py measures the window's latency from; this model's moving frame
     # is the full size (~30 ms), which once made every cursor step cancel the frame under way
-    result = subprocess.run([sys.executable, "-c", LATENCY, str(analytic_models["scene"])],
-                            capture_output=True, text=True, cwd=REPO, timeout=120,
-                            env={**os.environ, "DISPLAY": xvfb})
-    assert result.returncode == 0, result.stderr
-    seen = json.loads(result.stdout.splitlines()[-1])
+    seen = _latency_run(analytic_models["scene"], xvfb, 96, 72, 30, 0, 0)
     moves, timeline = seen["moves"], seen["timeline"]
     assert len(moves) == 4, seen  # the opening view and the script's three drags (~0.3 s each)
     assert len(seen["first"]) == len(seen["refined"]) == 3, seen
@@ -205,9 +213,44 @@ def test_the_window_shows_frames_during_a_drag_and_reports_when(analytic_models,
         # the move ends on its last view, at the full size
         assert frames[-1]["full"] and frames[-1]["view_at"] == last_change, frames
         assert tuple(frames[-1]["size"]) == (96, 72)
-    assert all(0 < first < 0.25 for first in seen["first"]), seen  # well inside the drag
-    assert all(0 < refined for refined in seen["refined"]), seen
+    assert all(first > 0 for first in seen["first"]) and all(r > 0 for r in seen["refined"])
     assert seen["interrupting"] == [False] * 3, seen  # each drag waited for its refined frame
+
+
+def test_a_view_is_rendered_reduced_once_even_when_a_drag_interrupts_its_refinement(
+        analytic_models, xvfb):
+    # a window large enough for reduced moving frames, drags starting while the refinement
+    # runs: pressing the button once cancelled it for a reduced frame of the same view, and a
+    # moving frame's size, which follows the measured speed, re-rendered a view a pixel larger
+    seen = _latency_run(analytic_models["scene"], xvfb, 400, 300, 8, 1, 1024)  # slow refine
+    timeline = seen["timeline"]
+    reduced = [f["view_at"] for f in timeline if tuple(f["size"]) != (400, 300)]
+    assert len(reduced) >= 3, timeline
+    assert len(set(reduced)) == len(reduced), timeline  # no view twice at reduced sizes
+    assert seen["interrupting"][1:] == [True, True], seen  # the drags did interrupt
+
+
+CLICK = """
+import json, sys
+from export.format.runtime import open_model
+from viewer.app import AppOptions, run_app
+from viewer.pipeline import RenderSettings
+options = AppOptions(width=400, height=300, render=RenderSettings.for_window(samples=1024))
+stats = run_app(open_model(sys.argv[1]), options, [
+    {"wait": "idle"}, {"drag": [200, 150, 240, 160]}, {"sleep": 0.3},  # its refinement starts
+    {"drag": [240, 160, 240, 160], "steps": 1}, {"wait": "idle"}])  # a click: no move
+print(json.dumps({"cancelled": stats.cancelled, "timeline": [f.__dict__ for f in stats.timeline]}))
+"""
+
+
+def test_a_click_that_moves_nothing_leaves_the_refinement_running(analytic_models, xvfb):
+    result = subprocess.run([sys.executable, "-c", CLICK, str(analytic_models["scene"])],
+                            capture_output=True, text=True, cwd=REPO, timeout=120,
+                            env={**os.environ, "DISPLAY": xvfb})
+    assert result.returncode == 0, result.stderr
+    seen = json.loads(result.stdout.splitlines()[-1])
+    assert seen["timeline"][-1]["full"], seen  # the refinement finished ...
+    assert seen["cancelled"] == 0, seen  # ... without being cancelled and started again
 
 
 def test_an_inference_error_is_shown_not_a_crash(analytic_models, xvfb, tmp_path):

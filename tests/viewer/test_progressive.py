@@ -27,3 +27,15 @@ def test_full_size_follows_the_window_and_moving_frames_shrink_to_a_sixteenth():
     assert policy.interactive_size((800, 600)) == (50, 38)  # 1/16 per side at the least
     policy.coarser()
     assert policy.full_size((800, 600)) == (566, 424)  # half the pixels
+
+
+def test_a_refinement_runs_in_blocks_of_about_twenty_milliseconds():
+    policy = Progressive()
+    assert policy.refine_block_rays(8192) == 8192  # nothing measured: the pipeline's own
+    policy.measured(pixels=100_000, seconds=1.0)  # 100 k px/s · 0.02 s = 2000 rays
+    assert policy.refine_block_rays(8192) == 2000
+    assert policy.refine_block_rays(1000) == 1000  # never larger than the pipeline's
+    policy = Progressive()
+    policy.measured(pixels=10, seconds=1.0)  # very slow (the course NeRF): a floor of 256
+    assert policy.refine_block_rays(8192) == 256
+    assert policy.refine_block_rays(100) == 100
