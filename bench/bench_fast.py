@@ -246,8 +246,8 @@ def viewer_section(args) -> list[list]:
 
 
 def bake_section(args) -> list[list]:
-    """Each model's baked grid at several σδ thresholds (the course model: baked; the fast
-    field: its own grid refined), int8 + early stop (the fastest viewer), on every held-out
+    """Each model's baked grid at several σδ thresholds (the course model: baked at 64³ and
+    refined to 128³; the fast field: its own grid refined), int8 + early stop (the fastest viewer), on every held-out
     view: frame time and PSNR against the truth and the exact render."""
     from train.data import load_scene
 
@@ -290,7 +290,7 @@ def _grid_rows(label, onnx_model, thresholds, scene, views, exact, args) -> list
     (when it has one: the exact viewer) and each baked / refined threshold."""
     from export.format.occupancy import OccupancyGrid
     from export.format.conventions import psnr_from_mse
-    from viewer.bake import bake_occupancy, refine_occupancy
+    from viewer.bake import bake_and_refine, refine_occupancy
     from viewer.headless import HeadlessRenderer
     from viewer.pipeline import RenderSettings, onnx_infer
     from viewer.skipping import SkippingInfer
@@ -305,7 +305,7 @@ def _grid_rows(label, onnx_model, thresholds, scene, views, exact, args) -> list
         if threshold is None:
             grid = own
         elif own is None:
-            grid = bake_occupancy(base, onnx_model.metadata, sigma_delta=threshold)
+            grid = bake_and_refine(base, onnx_model.metadata, sigma_delta=threshold)
         else:
             grid = refine_occupancy(base, own, onnx_model.metadata, sigma_delta=threshold)
         with HeadlessRenderer(onnx_model, RenderSettings(early_stop=args.early_stop)) as r:

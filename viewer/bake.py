@@ -120,6 +120,16 @@ def bake_occupancy(infer, metadata: dict, resolution: int = DEFAULT_RESOLUTION,
     return OccupancyGrid(dilated, center, radius)
 
 
+def bake_and_refine(infer, metadata: dict, resolution: int = DEFAULT_RESOLUTION,
+                    probes: int = DEFAULT_PROBES,
+                    sigma_delta: float = DEFAULT_SIGMA_DELTA) -> OccupancyGrid:
+    """The grid of a model without one: `bake_occupancy` coarse and dilated (it finds every
+    surface), then only its occupied cells probed at REFINE_FACTOR× the resolution
+    (`refine_occupancy`), so the fine cells hug the surfaces (BENCHMARKS.md, session 11)."""
+    coarse = bake_occupancy(infer, metadata, resolution, probes, sigma_delta)
+    return refine_occupancy(infer, coarse, metadata, probes, sigma_delta)
+
+
 def refine_occupancy(infer, grid: OccupancyGrid, metadata: dict, probes: int = DEFAULT_PROBES,
                      sigma_delta: float = REFINE_SIGMA_DELTA, factor: int = REFINE_FACTOR,
                      batch: int = 2**18) -> OccupancyGrid:
@@ -175,10 +185,7 @@ def cached_occupancy(model, infer, resolution: int = DEFAULT_RESOLUTION,
             return grid
     log(f"baking an occupancy grid for {path.name} {message}")
     if refine is None:
-        # coarse and dilated first (it finds every surface), then only its occupied cells
-        # probed at twice the resolution: the fine cells hug the surfaces (BENCHMARKS.md)
-        coarse = bake_occupancy(infer, model.metadata, resolution, probes, sigma_delta)
-        grid = refine_occupancy(infer, coarse, model.metadata, probes, sigma_delta)
+        grid = bake_and_refine(infer, model.metadata, resolution, probes, sigma_delta)
     else:
         grid = refine_occupancy(infer, refine, model.metadata, probes, sigma_delta)
     reasons = []
