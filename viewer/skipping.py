@@ -7,8 +7,8 @@ parity with the torch reference are untouched.
 - Occupancy skipping evaluates only the samples in occupied cells of the model's occupancy
   grid (its metadata). The fast field's density is zero elsewhere by construction of the
   grid, so the frame is the exact render (`train.fast.render_rays`).
-- Early termination walks the samples front to back in slabs and stops evaluating a ray once
-  its transmittance T falls below `early_stop`: what it could still add is at most T, so the
+- Early termination walks each ray's samples front to back in slabs and stops evaluating a ray
+  once its transmittance T falls below `early_stop`: what it could still add is at most T, so the
   colour (and opacity) change by less than `early_stop`.
 
 `SkippingInfer` is a ray-level infer (the convention of viewer/pipeline.py): the pipeline calls
@@ -73,6 +73,10 @@ class Packed:
         return rgb, sigma
 
 
+MAX_SLAB = 16
+"""The widest slab of early termination's passes (samples of each ray)."""
+
+
 class SkippingInfer:
     """infer(points [n_rays·N, 3], directions [n_rays·N, 3]) -> (rgb, sigma), skipping samples.
 
@@ -81,11 +85,13 @@ class SkippingInfer:
     """
 
     def __init__(self, base_infer, depths, occupancy: OccupancyGrid | None = None,
-                 early_stop: float | None = None, slab: int = 16):
+                 early_stop: float | None = None, slab: int = 4):
         self.base_infer = base_infer
         self.depths = np.asarray(depths, dtype=np.float32)
         self.occupancy = occupancy
         self.early_stop = early_stop
+        if int(slab) != slab or slab < 1:
+            raise ValueError(f"slab must be a positive integer, got {slab!r}")
         self.slab = int(slab)
         n = self.depths.shape[0]
         self.deltas = np.append(np.diff(self.depths), np.float32(LAST_DELTA)).astype(np.float32)
@@ -149,9 +155,15 @@ class SkippingInfer:
         return those evaluated, packed. directions_of(indices into the list) -> their
         directions [m, 3].
 
-        With early_stop: front to back, one slab of samples at a time (the samples of slab k
-        have sample index in [k·slab, (k+1)·slab); a stable sort groups them, ray order
-        kept), dropping the rays whose transmittance fell below early_stop."""
+        With early_stop: front to back, one slab of each ray's own listed samples at a time,
+        dropping the rays whose transmittance fell below early_stop after each. Slab k holds
+        the samples whose rank along their ray (0 = the ray's first listed sample) lies in
+        [edges[k], edges[k + 1]), edges 0, slab, 2·slab, 4·slab, … with widths of at most
+        MAX_SLAB: short first, where most rays end, wider after, so a long ray costs few
+        passes but still stops within MAX_SLAB samples of where it could. Counting from each ray's
+        first occupied sample rather than from the near plane (slabs of 16 sample indices
+        until session 11) evaluates 20 % fewer samples of the fast Lego model (3.6 a ray at
+        400², was 4.4; BENCHMARKS.md). A stable sort groups them, ray order kept."""
         N = self.n_samples
         self.evaluated = 0
         if self.early_stop is None:  # all of them (a slice: no copy)
@@ -160,9 +172,13 @@ class SkippingInfer:
         rgb = np.zeros((ray.size, 3), np.float32)  # per listed sample, in list order
         sigma = np.zeros(ray.size, np.float32)
         done = np.zeros(ray.size, bool)
-        slab_of = sample // self.slab
+        rank = np.arange(ray.size) - np.searchsorted(ray, ray)  # ray-major: from its first
+        edges = [0, self.slab]
+        while edges[-1] < N:  # doubling widths, at most MAX_SLAB
+            edges.append(edges[-1] + min(edges[-1], max(MAX_SLAB, self.slab)))
+        slab_of = np.searchsorted(np.asarray(edges[:-1]), rank, side="right") - 1
         order = np.argsort(slab_of, kind="stable")
-        bounds = np.searchsorted(slab_of[order], np.arange(-(-N // self.slab) + 1))
+        bounds = np.searchsorted(slab_of[order], np.arange(len(edges)))
         alive = np.ones(n_rays, dtype=bool)
         optical = np.zeros(n_rays, np.float64)
         for k in range(len(bounds) - 1):

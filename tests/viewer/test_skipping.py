@@ -224,3 +224,31 @@ def test_column_lookup_equals_the_row_lookup():
         expected = grid.occupied(points)
         assert expected.sum() > 1000 and (~expected).sum() > 1000
         np.testing.assert_array_equal(grid.occupied_columns(*points.T), expected)
+
+
+def test_early_termination_counts_each_ray_from_its_first_occupied_sample():
+    # an opaque slab (σ huge) filling the upper half of the box in z, rays along +z from
+    # different heights: each is opaque after its first occupied sample, so each evaluates
+    # exactly one slab of `slab` samples, wherever along it that first sample lies (slabs of
+    # sample indices from the near plane evaluated up to 15 more)
+    grid = np.zeros((8, 8, 8), bool)
+    grid[:, :, 4:] = True
+    occupancy = OccupancyGrid(grid, np.zeros(3, np.float32), 1.0)
+    depths = np.linspace(0.5, 3.0, 64, dtype=np.float32)
+    n = 40
+    origins = np.zeros((n, 3), np.float32)
+    origins[:, :2] = np.linspace(-0.5, 0.5, n)[:, None]
+    origins[:, 2] = -1.6 + np.linspace(0.0, 0.6, n)  # the first occupied index varies
+    directions = np.tile(np.array([[0.0, 0.0, 1.0]], np.float32), (n, 1))
+
+    def opaque(points, dirs):
+        return np.full((len(points), 3), 0.5, np.float32), np.full(len(points), 1e4, np.float32)
+
+    packed = SkippingInfer(opaque, depths, occupancy, early_stop=1e-3, slab=4).infer_packed(
+        origins, directions)
+    counts = np.diff(packed.ray_start)
+    first = packed.sample[packed.ray_start[:-1]]
+    assert len(np.unique(first % 16)) > 4  # the rays do start at different places
+    np.testing.assert_array_equal(counts, np.full(n, 4))
+    depth_z = origins[:, 2] + depths[first]  # the first evaluated sample is the first occupied
+    assert (depth_z >= 0).all() and (depth_z - (depths[1] - depths[0]) < 0).all()
