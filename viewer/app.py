@@ -102,7 +102,7 @@ class AppStats:
     title: str = ""  # the window title when it closed
     moves: list[float] = field(default_factory=list)
     timeline: list[ShownFrame] = field(default_factory=list)
-    cancelled: int = 0  # refinements cancelled (by a move)
+    cancelled: int = 0  # jobs cancelled: refinements a move overtook, frames gone stale
 
 
 @dataclass
@@ -449,9 +449,9 @@ class App:
         if key == self.failed_key:
             return
         size = key[1]
-        # a frame asked for while moving is never cancelled, even at the full size (a fast
-        # model's moving frame can be): else every new cursor position would cancel the last
-        # frame, and a drag would show nothing until it stopped
+        # a frame asked for while moving is not cancelled by later moves, even at the full size
+        # (a fast model's moving frame can be): else every new cursor position would cancel
+        # the last frame, and a drag would show nothing until it stopped
         job = Job(key, size, refine=not moving, produce=self._produce(size, refine=not moving),
                   view_at=self._moved_at)
         self.active = self.worker.submit(job)

@@ -45,8 +45,9 @@ DEFAULT_SIGMA_DELTA = 0.05
 """A probe counts as occupied when σ · δ (δ: the model's sample spacing; α ≈ σδ per sample)
 exceeds this (`nerf-view --bake-threshold`), in both stages of a bake (64³ dilated, then its
 occupied cells at 128³). Measured on a course Lego model (BENCHMARKS.md, session 11; held-out
-PSNR 21.530 dB exact): 0.05 keeps 8.2 % of the 128³ cells, 7.7 samples a ray of 64, PSNR
-21.530 (the 64³ stage alone: 14.7 samples); 0.2 keeps 5.2 %, 5.0 samples, 21.494. What a
+PSNR 21.53 dB exact): 0.05 keeps 8.2 % of the 128³ cells, 7.7 samples a ray of 64, PSNR
+within ±0.02 dB per view (the 64³ stage alone: 14.7 samples); 0.2 keeps 5.2 %, 5.0 samples,
+−0.14 … +0.16 dB. What a
 threshold drops is density below it per sample, summed along a ray: a soft medium (σδ ≈ 0.1
 per sample over many samples) disappears at 0.2, so the default stays low."""
 REFINE_FACTOR = 2
