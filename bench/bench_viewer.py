@@ -35,6 +35,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import machine, show_defaults, table  # noqa: E402
+from export.format.conventions import psnr_from_mse  # noqa: E402
 from export.format.runtime import open_model  # noqa: E402
 from export.onnx_export import export_checkpoint  # noqa: E402
 from train.checkpoint import build_model, load_checkpoint, save_checkpoint  # noqa: E402
@@ -90,8 +91,7 @@ def evaluated(frame) -> str:
 
 def psnr_to(frame, reference) -> float:
     """PSNR (dB) of the frame's rgb against the torch render's."""
-    mse = float(np.mean((frame.rgb - reference.rgb.numpy()) ** 2))
-    return float("inf") if mse == 0 else -10 * np.log10(mse)
+    return psnr_from_mse(float(np.mean((frame.rgb - reference.rgb.numpy()) ** 2)))
 
 
 def max_difference(frame, reference) -> float:

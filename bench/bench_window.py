@@ -8,8 +8,9 @@ the refined (full-size) picture after it stops, in the real glfw window.
 Each window size opens `nerf-view MODEL` (the window's defaults: RenderSettings.for_window, a
 baked or refined occupancy grid and early termination; the bake is cached beside the model, so
 the first window may bake it), waits until the first full-size frame shows, then makes --moves
-short drags (8 cursor steps, ~0.1 s each) through viewer.script (see `script`). From the frames the window reports (viewer.app.AppStats: when each move
-began, when each frame reached the screen and when the view it shows last changed):
+short drags (8 cursor steps, ~0.1 s each) through viewer.script (see `script`). From the
+frames the window reports (viewer.app.AppStats: when each move began, when each frame reached
+the screen and when the view it shows last changed):
 
 - first picture: from a move's first view change to the first frame on screen that shows a
   view of that move (reduced while moving, sized by viewer.progressive to ~80 ms), for moves
@@ -45,15 +46,15 @@ def script(width: int, height: int, moves: int, steps: int = 8,
     refined frame and a pause longer than the window's settle time, or, with `interrupt`, by
     only INTERRUPT_AFTER seconds, so the next drag starts while that refinement is under way."""
     cx, cy = width / 2, height / 2
-    script: list[dict] = [{"wait": "idle"}, {"sleep": 0.3}]
+    plan: list[dict] = [{"wait": "idle"}, {"sleep": 0.3}]
     for i in range(moves):
         dx = 40 if i % 2 == 0 else -40
-        script.append({"drag": [cx, cy, cx + dx, cy + 10], "steps": steps})
+        plan.append({"drag": [cx, cy, cx + dx, cy + 10], "steps": steps})
         if interrupt and i + 1 < moves:
-            script.append({"sleep": INTERRUPT_AFTER})
+            plan.append({"sleep": INTERRUPT_AFTER})
         else:
-            script += [{"wait": "idle"}, {"sleep": 0.3}]
-    return script + [{"quit": True}]
+            plan += [{"wait": "idle"}, {"sleep": 0.3}]
+    return plan + [{"quit": True}]
 
 
 INTERRUPT_AFTER = 0.3

@@ -4,20 +4,20 @@ Threads: the UI thread owns glfw and the GL context (GL contexts are bound to on
 maps input to the camera (viewer.controls), composites finished blocks into the frame's textures
 (viewer.compositor) and draws them (viewer.display). A viewer.worker.RenderWorker thread runs the
 CPU half of the pipeline (rays + onnxruntime) for one requested camera state at a time.
-Progressive (viewer.progressive): while the view changes, frames are requested at a reduced
-resolution; once it has been still for SETTLE_SECONDS the full resolution follows (cancelled
-between blocks if the view moves again). The last complete frame stays on screen until the next
-one is done. `--script` input goes through the same handlers (viewer.script).
+Progressive (viewer.progressive): while the view changes (Motion), frames are requested at a
+reduced resolution; once it has been still for SETTLE_SECONDS the full resolution follows
+(cancelled between blocks if the view moves again). The last complete frame stays on screen
+until the next one is done. `--script` input goes through the same handlers (viewer.script).
 
 Length: everything here touches glfw or the GL context (window, callbacks, frame upload, draw,
-title); the pure parts already live in controls/progressive/worker/script, and every method is
-short. What is left would split only by cutting the App's state across files.
+title); the pure parts already live in controls, progressive (frame sizes, Motion), worker and
+script, and every method is short. What is left would split only by cutting the App's state
+across files.
 """
 
 from __future__ import annotations
 
 import ctypes
-import math
 import queue
 import time
 from dataclasses import dataclass, field
@@ -37,12 +37,10 @@ from viewer.display import Display
 from viewer.gl import NEEDS
 from viewer.image_view import ImageViewState, view_rgba
 from viewer.pipeline import RenderSettings, ScenePipeline, StageTimes, orbit_camera
-from viewer.progressive import Progressive
+from viewer.progressive import Motion, Progressive
 from viewer.script import Script
 from viewer.worker import Done, Failed, Job, RenderWorker
 
-SETTLE_SECONDS = 0.15
-"""Stillness after which the full resolution is rendered."""
 IMAGE_BACKGROUND = (0.12, 0.12, 0.12)
 
 _BUTTONS = {glfw.MOUSE_BUTTON_LEFT: "left", glfw.MOUSE_BUTTON_RIGHT: "right",
@@ -226,9 +224,8 @@ class App:
         self.minimised = False
         self.quit = False
         self.dirty = True
-        self._last_state = None
-        self._moved_at = -math.inf
-        self._dragging, self._drag_started = False, math.inf
+        self.motion = Motion()
+        self.stats.moves = self.motion.moves
         self._screenshots = 0
         self.worker = RenderWorker(wake=glfw.post_empty_event)
         self.worker.start()
@@ -407,23 +404,12 @@ class App:
         """Start the frame the current view needs, if it is not on screen or under way."""
         if self.minimised or 0 in self.window_size:
             return
-        now = time.perf_counter()
-        state = self.target.state()
-        if state != self._last_state:
-            if now - self._moved_at >= SETTLE_SECONDS:
-                self.stats.moves.append(now)
-            self._last_state = state
-            self._moved_at = now
+        still_moving = self.motion.update(self.target.state(), self.controls.dragging,
+                                          time.perf_counter())
         # a playing path renders at the full size only: one size per frame, so each frame is
         # rendered once and no reduced or earlier frame's job is in flight when it moves on
         playing = self.path is not None and self.path.playing
-        if self.controls.dragging and not self._dragging:
-            self._drag_started = now
-        self._dragging = self.controls.dragging
-        # a drag is a move once it has changed the view: pressing the button alone must not
-        # replace a refinement under way by a reduced frame of the same view
-        dragged = self.controls.dragging and self._moved_at >= self._drag_started
-        moving = not playing and (dragged or now - self._moved_at < SETTLE_SECONDS)
+        moving = not playing and still_moving
         key = self._key(self._render_size(moving))
         full_key = self._key(self.progressive.full_size(self.window_size))
 
@@ -453,7 +439,7 @@ class App:
         # (a fast model's moving frame can be): else every new cursor position would cancel
         # the last frame, and a drag would show nothing until it stopped
         job = Job(key, size, refine=not moving, produce=self._produce(size, refine=not moving),
-                  view_at=self._moved_at)
+                  view_at=self.motion.moved_at)
         self.active = self.worker.submit(job)
 
     def _cancel_active(self) -> None:

@@ -64,10 +64,10 @@ def _add_render_arguments(p) -> None:
                         f"per sample; default {DEFAULT_SIGMA_DELTA:g}, or {REFINE_SIGMA_DELTA:g} "
                         "when refining a model's own grid; 1e-4 keeps nearly all; higher is "
                         "faster and drops soft density: 0.2 takes the course Lego 400² frame "
-                        "from ~15 to ~9 s)")
+                        "from ~16 to ~10 s)")
     p.add_argument("--int8", action="store_true",
                    help="quantise the network's matmuls to int8 when loading (opt-in: ~2x "
-                        "faster for the course NeRF on a CPU with AVX-512/VNNI, ~1.15x with "
+                        "faster for the course NeRF on a CPU with AVX-512/VNNI, ~1.2x with "
                         "AVX2 only; ~10%% for the fast field, whose grid lookups dominate; "
                         "image within 0.1 dB)")
     p.add_argument("--provider", default="cpu",

@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+SETTLE_SECONDS = 0.15
+"""The view counts as moving until it has been still this long (then the refinement starts)."""
 INTERACTIVE_SECONDS = 0.08
 """Frame-time budget while the view moves."""
 SCALE_STEP = math.sqrt(2.0)
@@ -69,3 +71,30 @@ class Progressive:
         rate = pixels / seconds
         previous = self.pixels_per_second
         self.pixels_per_second = rate if previous is None else 0.5 * previous + 0.5 * rate
+
+
+class Motion:
+    """Whether the view is moving, from its state, the mouse and the clock (perf_counter
+    seconds). moved_at: when the view last changed; moves: when each move began (the first
+    change after SETTLE_SECONDS without one). A drag counts as moving once it has changed the
+    view: pressing the button alone must not replace a refinement under way by a reduced frame
+    of the same view."""
+
+    def __init__(self):
+        self.moved_at = -math.inf
+        self.moves: list[float] = []
+        self._state = None
+        self._dragging, self._drag_started = False, math.inf
+
+    def update(self, state, dragging: bool, now: float) -> bool:
+        """Record the view's state at `now`; whether it is moving."""
+        if state != self._state:
+            if now - self.moved_at >= SETTLE_SECONDS:
+                self.moves.append(now)
+            self._state = state
+            self.moved_at = now
+        if dragging and not self._dragging:
+            self._drag_started = now
+        self._dragging = dragging
+        dragged = dragging and self.moved_at >= self._drag_started
+        return dragged or now - self.moved_at < SETTLE_SECONDS

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from viewer.progressive import Progressive
+from viewer.progressive import SETTLE_SECONDS, Motion, Progressive
 
 
 def test_progressive_sizes_follow_scale_and_throughput():
@@ -39,3 +39,14 @@ def test_a_refinement_runs_in_blocks_of_about_twenty_milliseconds():
     policy.measured(pixels=10, seconds=1.0)  # very slow (the course NeRF): a floor of 256
     assert policy.refine_block_rays(8192) == 256
     assert policy.refine_block_rays(100) == 100
+
+
+def test_motion_counts_a_drag_as_a_move_only_once_it_changes_the_view():
+    motion = Motion()
+    assert motion.update("a", False, 10.0)  # the first view: a change
+    assert not motion.update("a", False, 10.0 + SETTLE_SECONDS)  # still long enough
+    assert not motion.update("a", True, 11.0)  # the button pressed, nothing moved yet
+    assert motion.update("b", True, 11.01)  # the drag moved the view: a new move
+    assert motion.update("b", True, 12.0)  # held still mid-drag: still moving
+    assert not motion.update("b", False, 12.0 + SETTLE_SECONDS)
+    assert motion.moves == [10.0, 11.01] and motion.moved_at == 11.01
