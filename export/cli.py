@@ -17,7 +17,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
+from export.format.progress import progress_bar
 
 from export import mesh, threshold
 from export.format.conventions import to_data_frame, view_intrinsics
@@ -210,7 +210,7 @@ def _write_mesh(args, model, source: str) -> None:
 
     def progress(done: int, total: int) -> None:
         if not bars:
-            bars.append(tqdm(total=total, desc="σ grid", unit="pt", unit_scale=True,
+            bars.append(progress_bar(total=total, desc="σ grid", unit="pt", unit_scale=True,
                              disable=None))  # None: shown on a terminal only
         bars[0].update(done - bars[0].n)
 
@@ -273,7 +273,7 @@ def _write_points(args, model) -> None:
     rng = np.random.default_rng(0)
     points, colors = [], []
     with HeadlessRenderer(model) as renderer:
-        for pose in tqdm(metadata["poses"], desc="views", unit="view", disable=None):
+        for pose in progress_bar(metadata["poses"], desc="views", unit="view", disable=None):
             frame = renderer.render(pose, H, W, K)
             origins, directions = get_rays(H, W, K, pose)
             view_points, view_colors = mesh.depth_points(origins, directions, frame.depth,

@@ -101,7 +101,8 @@ def scene_render_config(payload: dict, path: str | os.PathLike) -> dict:
     render_config = payload.get("render_config") or {}
     metadata = build_metadata(payload["kind"], payload.get("model_config") or {}, render_config,
                               source=str(path))
-    return {**render_config, "n_samples": metadata["n_samples"]}
+    return {**render_config, "n_samples": metadata["n_samples"],
+            "scene_model": metadata["scene_model"]}
 
 
 def build_model(payload: dict, path: str | os.PathLike = "checkpoint") -> torch.nn.Module:

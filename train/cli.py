@@ -26,9 +26,11 @@ from export.format.cli import (OneLineArgumentParser, int_list, non_negative_flo
                                non_negative_int, positive_float, positive_int)
 from export.format.errors import (UserError, check_folder_writable, check_memory,
                                  check_writable, cli_entry, ensure_dir)
+from export.format.scene_model import SceneModel
 from train.data import load_scene, save_course_npz
 from train.images import load_image
 from train.io import write_json
+from train.llff import is_llff_folder
 from train.procedural import make_procedural_scene
 
 TRAIN_EXTRA = ("torch", "matplotlib", "skimage")
@@ -42,7 +44,7 @@ try:  # torch, through the presets' model configs too; main() names it when it i
     from train import distributed
     from train.checkpoint import MODEL_KINDS, load_checkpoint
     from train.perf import PRECISIONS, resolve_precision
-    from train.presets import PRESETS, ScenePreset, get_preset
+    from train.presets import PRESETS, ScenePreset, for_scene_model, get_preset
 except ModuleNotFoundError as error:
     if error.name not in TRAIN_EXTRA:
         raise
@@ -220,6 +222,9 @@ def _add_preset_arguments(p) -> None:
     p.add_argument("--pixel-jitter", action=argparse.BooleanOptionalAction, default=None,
                    help="fast preset: train on rays through random points of their pixels "
                         "(off: it costs held-out PSNR, see BENCHMARKS.md)" + FROM_PRESET)
+    p.add_argument("--distortion-weight", type=non_negative_float, metavar="W",
+                   help="fast field: weight of the distortion loss (compact weights along each "
+                        "ray, no fog; default: " + _per_preset("distortion_weight") + ")")
     p.add_argument("--tv-weight", type=non_negative_float, metavar="W",
                    help="fast preset: weight of the total-variation penalty on its feature "
                         "grids (0 = off)" + FROM_PRESET)
@@ -238,10 +243,13 @@ def _add_scene_data_arguments(p) -> None:
                    help="composite RGBA inputs over this colour; random: over a fresh colour "
                         "per training ray (RGBA data), evaluated and viewed over white")
     p.add_argument("--split", help="views of a nerf_synthetic folder or transforms.json: train, "
-                   "val, test, all or a join such as train+val (default: train where the data "
-                   "has one, else all)")
+                   "val, test, all or a join such as train+val; of an LLFF folder: train, test "
+                   "(every 8th view) or all (default: train where the data has one, else all)")
     p.add_argument("--scale", type=positive_float,
                    help="scale camera translations (default: 1/3 for nerf_synthetic, else 1)")
+    p.add_argument("--downscale", type=positive_int, metavar="N",
+                   help="LLFF folder: its images_N/ (or images/ resized N times; default: "
+                        "images/)")
 
 
 def _add_scene_run_arguments(p) -> None:
@@ -297,6 +305,13 @@ def _run_scene(args) -> int:
         preset, holdout = _resumed_preset(args, checkpoint, scene)
     else:
         preset, holdout = _scene_preset(args), args.holdout
+        given = {field for field, option in _TRAINING_OPTIONS.items()
+                 if getattr(args, option, None) is not None}
+        preset, changes = for_scene_model(preset, _scene_model_kind(scene), given)
+        if changes and world.is_main():
+            print(f"scene model {_scene_model_kind(scene)}: "
+                  + ", ".join(f"{field} {value:g}" for field, value in changes.items())
+                  + " (presets.SCENE_MODEL_CHANGES; options given on the command line win)")
     preset.validate()
     check_split(scene, preset, holdout)  # --holdout, near/far: before writing anything
     if device == "cpu":  # the host's memory (a GPU's is not checked)
@@ -305,7 +320,8 @@ def _run_scene(args) -> int:
     out = ensure_dir(args.out) if main else args.out
     ranks = f" × {world.size} ranks" if world.distributed else ""
     if main:
-        print(f"{scene.name}: {scene.n_views} views at {scene.W}×{scene.H}, preset "
+        print(f"{scene.name}: {scene.n_views} views at {scene.W}×{scene.H}, scene model "
+              f"{_scene_model_kind(scene)}, preset "
               f"{preset.name}, {preset.iterations} iterations, {preset.n_samples} samples, "
               f"{_precision_note(preset.precision, device)} on {device}{ranks}")
     try:
@@ -328,6 +344,10 @@ def _run_scene(args) -> int:
     print(f"held-out PSNR {result.test_psnr:.2f} dB (views: {views}) after {result.iteration} "
           f"iterations, {result.seconds:.0f} s -> {out}")
     return 0
+
+
+def _scene_model_kind(scene) -> str:
+    return (scene.scene_model or SceneModel()).kind
 
 
 def _check_run_folder(args) -> Path:
@@ -363,6 +383,7 @@ def _training_scene(args):
     args.random_background = True if random_background else None  # a preset field
     try:
         return load_scene(args.data, size=args.size, scale=args.scale, split=args.split,
+                          downscale=args.downscale,
                           background=RANDOM_BACKGROUND_SHOWN if random_background
                           else args.background)
     except MemoryError:  # the view count and aspect are known only while loading
@@ -377,6 +398,7 @@ _TRAINING_OPTIONS = {
     "eval_every": "eval_every",
     "precision": "precision", "chunk": "chunk", "seed": "seed", "perturb": "perturb",
     "background_opacity": "background_opacity", "tv_weight": "tv_weight",
+    "distortion_weight": "distortion_weight",
     "pixel_jitter": "pixel_jitter", "random_background": "random_background",
 }
 RANDOM_BACKGROUND_SHOWN = "white"
@@ -494,9 +516,12 @@ def _add_eval_parser(sub) -> None:
     p.add_argument("data", help="the scene: nerf_synthetic folder, transforms.json, .npz or "
                    "'procedural'")
     p.add_argument("--split", help="views to score: test (default where the data has one, "
-                   "else all), val, train, all, or a join such as train+val")
+                   "else all), val, train, all, or a join such as train+val; LLFF: test is "
+                   "every 8th view")
     p.add_argument("--size", type=positive_int,
                    help="render and score at this width (default: the views' own)")
+    p.add_argument("--downscale", type=positive_int, metavar="N",
+                   help="LLFF folder: score its images_N/ views (default: images/)")
     p.add_argument("--background", choices=("black", "white"),
                    help="composite renders and images over this colour (default: the model's)")
     p.add_argument("--scale", type=positive_float,
@@ -523,8 +548,8 @@ def _run_eval(args) -> int:
     from train.transforms import ALL, default_split, is_transforms_source
 
     data = Path(args.data)
-    split = args.split or (default_split(data, "test") if data.exists()
-                           and is_transforms_source(data) else ALL)
+    split = args.split or ("test" if is_llff_folder(data) else default_split(data, "test")
+                           if data.exists() and is_transforms_source(data) else ALL)
     out = args.out or args.model.parent / f"eval_{split}"
     check_folder_writable(out)  # before rendering every view, not after
     onnx = args.model.suffix == ".onnx"
@@ -537,7 +562,9 @@ def _run_eval(args) -> int:
     try:
         background = args.background or tuple(metadata.get("background", (0.0, 0.0, 0.0)))
         scene = load_scene(args.data, size=args.size, background=background, split=split,
-                           scale=args.scale or trained_scale(metadata))
+                           downscale=args.downscale,
+                           scale=args.scale or (None if is_llff_folder(data)
+                                                else trained_scale(metadata)))
         result = evaluate_views(render, views_from_scene(scene), progress=not args.quiet)
     finally:
         if close is not None:

@@ -40,8 +40,9 @@ from export.format.errors import UserError, check_memory
 from export.format.posefile import (check_images, check_poses, composite, read_npz, read_posed_npz,
                                     write_posed_npz)
 from train.images import read_image
+from train.llff import is_llff_folder, load_llff
 from train.procedural import PROCEDURAL_NAME, make_procedural_scene
-from train.scene import Scene
+from train.scene import DEFAULT_HOLDOUT_COUNT, Scene
 from train.transforms import ALL, derive_bounds, is_transforms_source, read_split
 
 COURSE_NEAR = 0.667
@@ -50,7 +51,6 @@ TINY_NERF_NEAR = 2.0
 TINY_NERF_FAR = 6.0
 BLENDER_SCALE = 1.0 / 3.0
 """Default translation scale for Blender scenes: radius ~4.03 -> 1.344, the course's cameras."""
-DEFAULT_HOLDOUT_COUNT = 5
 
 BACKGROUNDS = {"black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0)}
 
@@ -65,9 +65,10 @@ def load_scene(
     background: str | tuple[float, float, float] = "black",
     scale: float | None = None,
     split: str | None = None,
+    downscale: int | None = None,
 ) -> Scene:
     """Load a scene from a course/tiny_nerf `.npz`, a nerf_synthetic folder, a nerfstudio or
-    instant-ngp transforms.json (or its folder), or "procedural".
+    instant-ngp transforms.json (or its folder), an LLFF folder, or "procedural".
 
     size: output image width W (height keeps the aspect ratio); images are box-filtered
         (integer factors average blocks exactly) and K is scaled with them. None keeps the size
@@ -78,7 +79,10 @@ def load_scene(
         1/3 for nerf_synthetic folders (so near 0.667 / far 2 apply), 1 for everything else.
     split: which views of a nerf_synthetic folder or transforms.json ("train", "val", "test",
         "all", "train+val", ...; None: "train" where the data has one, else all of them;
-        `load_transforms`). The other sources have one set of views: None or "all".
+        `load_transforms`; an LLFF folder: "train", "test" (every 8th view) or "all"). The
+        other sources have one set of views: None or "all".
+    downscale: an LLFF folder's images_N (`train.llff`); refused for the other sources,
+        which take `size`.
     """
     background_rgb = _parse_background(background)
     if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer))
@@ -88,6 +92,17 @@ def load_scene(
         raise UserError(f"--scale must be a positive finite number, got {scale!r}")
 
     path = Path(path_or_name)
+    if is_llff_folder(path):
+        if size is not None:
+            raise UserError(f"--size: {path} is an LLFF folder; pick its images_N with "
+                            f"--downscale N")
+        if scale is not None:
+            raise UserError(f"--scale: {path} is an LLFF folder, whose scale the forward "
+                            f"scene model sets (train/llff.py)")
+        return load_llff(path, split=split, downscale=downscale, background=background_rgb)
+    if downscale is not None:
+        raise UserError(f"--downscale {downscale}: {path} is not an LLFF folder "
+                        f"(poses_bounds.npy); use --size for the width of its views")
     if path.exists() and is_transforms_source(path):
         return load_transforms(path, split=split, size=size, background=background_rgb,
                                scale=scale)
@@ -258,17 +273,21 @@ def save_course_npz(scene: Scene, path: str | os.PathLike) -> None:
 
 
 def split_views(
-    n_views: int, holdout: list[int] | tuple[int, ...] | np.ndarray | None = None
+    n_views: int, holdout: list[int] | tuple[int, ...] | np.ndarray | None = None,
+    count: int = DEFAULT_HOLDOUT_COUNT,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(train_idx, test_idx), both sorted int64 arrays that partition range(n_views).
 
-    holdout: the test views. None: min(5, n_views − 1) indices spread evenly from the first
-    to the last view (np.linspace rounded, deduplicated; 100 views -> 0, 25, 50, 74, 99).
+    holdout: the test views. None: min(count, n_views − 1) indices spread evenly from the
+    first to the last view (np.linspace rounded, deduplicated; 100 views, count 5 -> 0, 25,
+    50, 74, 99; one view: the middle one).
     """
     if n_views < 1:
         raise UserError(f"a scene needs at least one view, got {n_views}")
+    if holdout is None and count == 1 and n_views > 1:
+        holdout = [n_views // 2]
     if holdout is None:
-        count = min(DEFAULT_HOLDOUT_COUNT, n_views - 1)
+        count = min(count, n_views - 1)
         test = np.unique(np.round(np.linspace(0, n_views - 1, count)).astype(np.int64))
     else:
         values = list(np.asarray(holdout).reshape(-1))

@@ -25,10 +25,11 @@ from typing import Callable
 
 import numpy as np
 from skimage.metrics import structural_similarity
-from tqdm.auto import tqdm
+from export.format.progress import progress_bar
 
 from export.format.conventions import psnr
 from export.format.errors import UserError, atomic_folder
+from export.format.scene_model import SceneModel
 from train.checkpoint import build_model, load_checkpoint, scene_render_config
 from train.images import save_image
 from train.io import write_json
@@ -90,7 +91,7 @@ def evaluate_views(render: Renderer, views: EvalViews, progress: bool = True) ->
                         f"{SSIM_MIN_SIDE} pixels (pass a larger --size)")
     start = time.perf_counter()
     per_view, renders = [], []
-    for i in tqdm(range(len(views.names)), desc="eval", unit="view", disable=not progress):
+    for i in progress_bar(range(len(views.names)), desc="eval", unit="view", disable=not progress):
         H, W = views.images[i].shape[:2]
         rgb, opacity = render(views.poses[i], views.intrinsics[i], H, W)
         picture = over_background(rgb, opacity, views.background)
@@ -111,10 +112,11 @@ def checkpoint_renderer(path, device: str = "cpu", chunk: int = 2**15
         raise UserError(f"{path}: an image model has no views to evaluate")
     config = scene_render_config(payload, path)
     model = build_model(payload, path).to(device)
+    scene_model = SceneModel.from_dict(config["scene_model"], str(path))
 
     def render(pose, K, H, W):
         result = render_view(model, pose, K, H, W, config["near"], config["far"],
-                             config["n_samples"], chunk, device)
+                             config["n_samples"], chunk, device, scene_model)
         return result.rgb.cpu().numpy(), result.opacity.cpu().numpy()
 
     return render, config

@@ -33,8 +33,9 @@ class FastConfig:
     radius: float | tuple[float, float, float] = 0.7
     """Half the side of that box (one number: a cube; three: per axis x, y, z); points
     outside it have zero density."""
-    resolutions: tuple[int, ...] = (16, 24, 36, 54, 80, 120)
-    """Cells per side of each feature grid, coarse to fine."""
+    resolutions: tuple = (16, 24, 36, 54, 80, 120)
+    """Cells per side of each feature grid, coarse to fine: a number (a cube), or a triple
+    (x, y, z) of cells along each axis (a warped scene's box, `forward_resolutions`)."""
     features: int = 2
     """Feature channels per level."""
     hidden: int = 64
@@ -48,23 +49,53 @@ class FastConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["center"], d["resolutions"] = list(self.center), list(self.resolutions)
+        d["center"] = list(self.center)
+        d["resolutions"] = [r if isinstance(r, int) else list(r) for r in self.resolutions]
         if isinstance(self.radius, tuple):
             d["radius"] = list(self.radius)
         return d
 
     def __post_init__(self):
         self.center = tuple(float(c) for c in self.center)
-        self.resolutions = tuple(int(r) for r in self.resolutions)
+        self.resolutions = tuple(int(r) if isinstance(r, (int, float)) else
+                                 tuple(int(c) for c in r) for r in self.resolutions)
         if isinstance(self.radius, (list, tuple)):
             self.radius = tuple(float(r) for r in self.radius)
         else:
             self.radius = float(self.radius)
 
+    def grid_shape(self, level: int) -> tuple[int, int, int]:
+        """(z, y, x) cells of feature grid `level`: grid_sample's [D, H, W] order."""
+        r = self.resolutions[level]
+        x, y, z = (r, r, r) if isinstance(r, int) else r
+        return z, y, x
+
     @property
     def half_extent(self) -> tuple[float, float, float]:
         """The box's half side along x, y, z."""
         return self.radius if isinstance(self.radius, tuple) else (self.radius,) * 3
+
+
+PIXELS_PER_CELL = 2.0
+"""A warped scene's finest grid level: one cell per this many pixels of the training views
+across x and y (`box_resolutions`)."""
+CELLS_PER_SAMPLE = 2.0
+"""... and this many cells per sample spacing along z."""
+
+
+def box_resolutions(half_extent, height: int, width: int, n_samples: int, levels: int,
+                    coarsest: int = 16) -> tuple[tuple[int, int, int], ...]:
+    """(x, y, z) cells of each grid level, coarse to fine, for a forward scene's NDC box of
+    `half_extent` (x, y, z): NDC x ∈ [−1, 1] spans the views' `width` pixels (y: `height`)
+    and z' ∈ [−1, 1] their `n_samples` samples, so the finest level has a cell per
+    PIXELS_PER_CELL pixels and CELLS_PER_SAMPLE cells per sample step; the levels between
+    are geometric from `coarsest`, per axis."""
+    hx, hy, hz = half_extent
+    finest = (width * hx / PIXELS_PER_CELL, height * hy / PIXELS_PER_CELL,
+              n_samples * hz * CELLS_PER_SAMPLE)
+    steps = [k / max(levels - 1, 1) for k in range(levels)]
+    return tuple(tuple(max(2, int(round(coarsest * (max(f, coarsest) / coarsest) ** k)))
+                       for f in finest) for k in steps)
 
 
 class FastField(nn.Module):
@@ -75,8 +106,8 @@ class FastField(nn.Module):
         self.config = config
         c = config
         self.grids = nn.ParameterList([
-            nn.Parameter(torch.empty(1, c.features, r, r, r).uniform_(-1e-4, 1e-4))
-            for r in c.resolutions
+            nn.Parameter(torch.empty(1, c.features, *c.grid_shape(level)).uniform_(-1e-4, 1e-4))
+            for level in range(len(c.resolutions))
         ])
         in_dim = c.features * len(c.resolutions)
         self.density_net = nn.Sequential(
@@ -145,14 +176,14 @@ class FastField(nn.Module):
         """
         total = 0.0
         for g in self.grids:
-            r = g.shape[-1]
-            flat = g.reshape(g.shape[1], -1)  # [features, r³], index (d · r + h) · r + w
-            # per axis: cells whose coordinate along it has a successor (< r − 1)
-            limit = torch.full((3, 3, 1), float(r))
-            limit[[0, 1, 2], [0, 1, 2]] = r - 1.0
+            D, H, W = g.shape[-3:]
+            flat = g.reshape(g.shape[1], -1)  # [features, D·H·W], index (d · H + h) · W + w
+            # per axis: cells whose coordinate along it has a successor (< size − 1)
+            limit = torch.tensor([float(D), float(H), float(W)]).repeat(3, 1)[..., None]
+            limit[[0, 1, 2], [0, 1, 2]] -= 1.0
             cell = (torch.rand((3, 3, n_cells), generator=generator) * limit).long()
-            index = (cell[:, 0] * r + cell[:, 1]) * r + cell[:, 2]  # [axis, n]
-            neighbour = index + torch.tensor([[r * r], [r], [1]])
+            index = (cell[:, 0] * H + cell[:, 1]) * W + cell[:, 2]  # [axis, n]
+            neighbour = index + torch.tensor([[H * W], [W], [1]])
             # one gather per level (cells and neighbours together): one sparse backward
             values = flat.index_select(1, torch.cat((index, neighbour)).reshape(-1))
             here, there = values.reshape(-1, 2, 3 * n_cells).unbind(1)
@@ -214,7 +245,8 @@ def _exclusive_transmittance(tau, is_last, ray_index, n_rays):
 
 def render_rays(field: FastField, origins, directions, near, far, n_samples, perturb=False,
                 generator=None, use_occupancy=True, autocast=None, intermediates=True,
-                prune_below: float | None = None):
+                prune_below: float | None = None, view_directions=None,
+                losses: dict | None = None):
     """Volume-render rays through the field, evaluating only samples in occupied cells.
 
     origins, directions: [n_rays, 3] (directions not normalised). Samples are the handout's
@@ -227,6 +259,10 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
     transmittance and alpha are dense [n_rays, n_samples] (None with intermediates=False,
     which training uses: building them costs more than the compositing itself).
     prune_below: skip samples whose transmittance (from a density-only probe) is below this.
+    view_directions: [n_rays, 3] the directions the network sees (a warped scene's world
+    directions, `train.scene_model.warp_rays`); None: `directions`.
+    losses: a dict to which training's regularisers of the packed samples are added:
+    "distortion" (`distortion_loss`, the mean over the rays).
     """
     n_rays = origins.shape[0]
     points, depths = stratified_sampling(origins, directions, near, far, n_samples,
@@ -253,13 +289,17 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
         ray_index, sample_index = ray_index[visible], sample_index[visible]
         t, deltas, is_last = t[visible], deltas[visible], is_last[visible]
     with ctx:
-        rgb, sigma = field.forward_raw(points[ray_index, sample_index], directions[ray_index])
+        seen = directions if view_directions is None else view_directions
+        rgb, sigma = field.forward_raw(points[ray_index, sample_index], seen[ray_index])
     rgb, sigma = rgb.float(), torch.relu(sigma.float())
     tau = sigma * deltas
     alpha = 1.0 - torch.exp(-tau)
     transmittance = _exclusive_transmittance(tau, is_last, ray_index, n_rays)
     weights = transmittance * alpha
 
+    if losses is not None:
+        bin_width = (far - near) / n_samples
+        losses["distortion"] = distortion_loss(weights, t, bin_width, ray_index, n_rays)
     out_rgb = torch.zeros(n_rays, 3).index_add(0, ray_index, weights[:, None] * rgb)
     out_depth = torch.zeros(n_rays).index_add(0, ray_index, weights * t)
     out_opacity = torch.zeros(n_rays).index_add(0, ray_index, weights)
@@ -274,6 +314,30 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
     return RenderResult(rgb=out_rgb, depth=out_depth, opacity=out_opacity,
                         weights=dense_weights, transmittance=dense_transmittance,
                         alpha=dense_alpha)
+
+
+def _exclusive_per_ray(values, ray_index, n_rays):
+    """Σ_{j<i} values_j within each ray, for packed values [n_packed] sorted by ray."""
+    inclusive = torch.cumsum(values, 0)
+    per_ray = torch.zeros(n_rays, dtype=values.dtype).index_add_(0, ray_index, values)
+    before_ray = torch.cumsum(per_ray, 0) - per_ray
+    return inclusive - values - before_ray[ray_index]
+
+
+def distortion_loss(weights, t, bin_width: float, ray_index, n_rays: int) -> torch.Tensor:
+    """mip-NeRF 360's distortion loss, mean over the rays, for packed samples sorted by ray
+    (depth increasing within each): Σ_ij w_i w_j |t_i − t_j| + ⅓ Σ_i w_i² · bin_width.
+
+    weights, t, ray_index: [n_packed]. It pulls each ray's weight into one compact stretch,
+    so fog (weight smeared along the ray, which real captures fall into early) becomes
+    surfaces, and early termination can skip what lies behind them. The pairwise sum in
+    O(n): 2 Σ_i w_i (t_i Σ_{j<i} w_j − Σ_{j<i} w_j t_j), the sums in float64.
+    """
+    w, td = weights.double(), t.double()
+    pairwise = 2.0 * (w * (td * _exclusive_per_ray(w, ray_index, n_rays)
+                           - _exclusive_per_ray(w * td, ray_index, n_rays))).sum()
+    own = (w * w).sum() * (bin_width / 3.0)
+    return ((pairwise + own) / max(n_rays, 1)).float()
 
 
 def _dense(packed, ray_index, sample_index, shape):

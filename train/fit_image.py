@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
+from export.format.progress import progress_bar
 
 from export.format.conventions import psnr_from_mse
 from export.format.errors import UserError
@@ -101,7 +101,7 @@ def fit_image(
     model = ImageMLP(ImageMLPConfig(config.num_frequencies, config.filter_size)).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     curve: list[tuple[int, float]] = []
-    bar = tqdm(
+    bar = progress_bar(
         range(1, config.iterations + 1), desc=desc or f"fit L={config.num_frequencies}",
         disable=not progress, unit="it", dynamic_ncols=True,
     )

@@ -16,15 +16,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
+from export.format.progress import progress_bar
 
 from export.format.conventions import psnr_from_mse
 from export.format.errors import UserError
+from export.format.scene_model import SceneModel
 from train.checkpoint import build_model, load_checkpoint, save_checkpoint
 from train import distributed
 from train.data import split_views
 from train.distributed import SINGLE, World
-from train.fast import FastField
+from train.fast import FastField, box_resolutions
 from train.hull import carve_occupancy, fit_box_to_hull
 from train.io import write_json
 from train.models import NerfMLP
@@ -35,6 +36,7 @@ from train.presets import ScenePreset
 from train.render import render_view
 from train.rendering import RenderResult
 from train.scene import Scene
+from train.scene_model import warped_box
 from train.stopping import StopSignals, TrainingInterrupted
 from train.steps import TrainState, choose_step, make_state
 
@@ -93,6 +95,7 @@ def render_config_for(scene: Scene, preset: ScenePreset, train_idx, test_idx) ->
         "scene_center": [float(c) for c in center],
         "scene_radius": float(radius),
         "scene": scene.name,
+        "scene_model": (scene.scene_model or SceneModel()).to_dict(),
         "train_config": {k: v for k, v in asdict(preset).items() if k != "model"},
     }
 
@@ -109,7 +112,7 @@ def check_split(scene: Scene, preset: ScenePreset, holdout) -> tuple[np.ndarray,
     held-out view to evaluate on (a 1-view scene), no training view, near/far out of order,
     or a random background without alpha.
     Cheap: the CLI calls it before it creates the output folder."""
-    train_idx, test_idx = split_views(scene.n_views, holdout)
+    train_idx, test_idx = split_views(scene.n_views, holdout, scene.progress_views)
     if test_idx.size == 0 or train_idx.size == 0:
         raise UserError(f"{scene.name}: {scene.n_views} view(s) with {test_idx.size} held out: "
                         f"training needs at least one training and one held-out view")
@@ -122,15 +125,49 @@ def check_split(scene: Scene, preset: ScenePreset, holdout) -> tuple[np.ndarray,
     return train_idx, test_idx
 
 
-def evaluate(model, scene: Scene, test_idx, near, far, n_samples, chunk, device):
+ESTIMATE_AGE = 200
+"""Iterations after which the cost of the last evaluation is measured again (by a progress
+evaluation) before a time budget stops on it: the occupancy grid, and so the cost of a render,
+shrinks as training goes on."""
+
+PROGRESS_PIXELS = 2**14
+"""The progress curve's evaluations score at most about this many pixels of each held-out
+view (every k-th row and column, `progress_stride`); the run's last evaluation scores them
+all. A PSNR over a regular subset of the pixels estimates the view's; rendering a 504×378
+view of a model whose occupancy grid is still full cost ~15-25 s, a large share of a budget."""
+
+
+def progress_stride(H: int, W: int) -> int:
+    """k: every k-th row and column of an H×W view keeps at most ~PROGRESS_PIXELS pixels."""
+    return max(1, math.ceil(math.sqrt(H * W / PROGRESS_PIXELS)))
+
+
+def strided_camera(K, H: int, W: int, stride: int) -> tuple[np.ndarray, int, int, int]:
+    """(K', H', W', offset): the camera whose pixel (u', v') is pixel (offset + stride·u',
+    offset + stride·v') of K's H×W image (offset = stride // 2), so rendering it renders
+    exactly those pixels' rays."""
+    offset = stride // 2
+    K = np.array(K, np.float64)
+    K[:2, :] /= stride
+    K[0, 2] -= offset / stride
+    K[1, 2] -= offset / stride
+    K[2] = [0.0, 0.0, 1.0]
+    return K, len(range(offset, H, stride)), len(range(offset, W, stride)), offset
+
+
+def evaluate(model, scene: Scene, test_idx, near, far, n_samples, chunk, device,
+             stride: int = 1):
     """Mean and per-view PSNR of the held-out views (renders over the scene's background, as
-    their images are), plus their renders (raw composites)."""
+    their images are), plus their renders (raw composites). stride: score every stride-th
+    pixel of each row and column only (`strided_camera`)."""
     renders, scores = [], []
     background = torch.tensor(scene.background, dtype=torch.float32, device=device)
     for i in test_idx:
-        render = render_view(model, scene.poses[i], scene.camera(i), scene.H, scene.W,
-                             near, far, n_samples, chunk, device)
-        target = torch.as_tensor(scene.images[i], device=device)
+        K, H, W, offset = strided_camera(scene.camera(i), scene.H, scene.W, stride)
+        render = render_view(model, scene.poses[i], K, H, W, near, far, n_samples, chunk,
+                             device, scene.scene_model)
+        target = torch.as_tensor(scene.images[i][offset::stride, offset::stride],
+                                 device=device)
         shown = render.rgb + (1.0 - render.opacity[..., None]) * background
         scores.append(psnr_from_mse(torch.mean((shown - target) ** 2)))
         renders.append(render)
@@ -162,31 +199,52 @@ class _Run:
     evaluation_seconds: float = 0.0
     """Wall time this process has spent evaluating, over `evaluations` (ScenePreset.eval_share)."""
     evaluations: int = 0
+    last_evaluation: tuple[float, float] = (0.0, 0.0)
+    """(seconds, fraction of the views' pixels) of the latest evaluation: what the last one, in
+    full, is expected to cost (`final_estimate`)."""
+    last_full: bool = False
+    """Whether the latest evaluation scored every pixel."""
+    estimated_at: int = 0
+    """The iteration of the latest evaluation (what `final_estimate` knows of the model)."""
 
     def elapsed(self) -> float:
         return self.seconds_before + time.perf_counter() - self.started
 
-    def evaluate_at(self, iteration: int, target_psnr: float | None, world: World
-                    ) -> tuple[list[RenderResult], bool]:
-        """The loop's evaluation: rank 0 evaluates, records (curve, checkpoint) and checks for a
+    def evaluate_at(self, iteration: int, target_psnr: float | None, world: World,
+                    full: bool = True) -> tuple[list[RenderResult], bool]:
+        """The loop's evaluation: rank 0 evaluates (every pixel, or with full=False the
+        progress curve's share, PROGRESS_PIXELS), records (curve, checkpoint) and checks for a
         collapse; every rank learns whether target_psnr was reached. (renders, reached)."""
         renders, reached = [], False
         if world.is_main():
-            mean, per_view, renders = self.evaluate()
+            mean, per_view, renders = self.evaluate(full)
+            self.estimated_at = iteration
             self.record(iteration, mean, per_view)
             self.check_collapse(iteration, renders)
             reached = target_psnr is not None and mean >= target_psnr
         return renders, bool(distributed.from_main(world, reached)[0])
 
-    def evaluate(self) -> tuple[float, list[float], list[RenderResult]]:
+    def evaluate(self, full: bool = True) -> tuple[float, list[float], list[RenderResult]]:
         s = self.state
         start = time.perf_counter()
+        stride = 1 if full else progress_stride(self.scene.H, self.scene.W)
         result = evaluate(s.model, self.scene, self.test_idx, s.near, s.far, s.preset.n_samples,
-                          s.preset.chunk, s.device)
+                          s.preset.chunk, s.device, stride)
         s.model.train()
-        self.evaluation_seconds += time.perf_counter() - start
+        seconds = time.perf_counter() - start
+        self.evaluation_seconds += seconds
         self.evaluations += 1
+        share = (len(range(stride // 2, self.scene.H, stride))
+                 * len(range(stride // 2, self.scene.W, stride))) / (self.scene.H * self.scene.W)
+        self.last_evaluation, self.last_full = (seconds, share), stride == 1
         return result
+
+    def final_estimate(self) -> float:
+        """Seconds the run's last (full) evaluation is expected to take: the latest
+        evaluation's, scaled to every pixel. A time budget stops training this much early, so
+        the run, its last evaluation included, ends within the budget."""
+        seconds, share = self.last_evaluation
+        return seconds / share if share > 0 else 0.0
 
     def may_evaluate(self, elapsed: float) -> bool:
         """Whether a periodic evaluation keeps evaluating within the preset's eval_share of
@@ -277,8 +335,8 @@ def train_scene(
     run = _start(scene, preset, out_dir, holdout, torch.device(device), resume, progress, world)
     state, step = run.state, choose_step(preset)
     if resume is None and main:  # the curve starts at the untrained model, so progress is visible;
-        mean, per_view, _ = run.evaluate()  # its checkpoint proves the folder is writable
-        run.record(0, mean, per_view)
+        mean, per_view, _ = run.evaluate(full=False)  # its checkpoint proves the folder is
+        run.record(0, mean, per_view)  # writable
     bar = _progress_bar(run, preset, time_budget, progress)
     renders, iteration = [], run.start_iteration
     with StopSignals() as stop:
@@ -289,14 +347,21 @@ def train_scene(
                                 f"(try a smaller --lr); training stopped, {run.kept()}")
             periodic = iteration % preset.eval_every == 0
             now = run.elapsed()
-            elapsed, signum, periodic = distributed.from_main(
-                world, now, stop.signum or 0, periodic and run.may_evaluate(now))
+            # the budget holds the last evaluation too: training stops that much early, by an
+            # estimate that a progress evaluation first brings up to date when it is old
+            closing = time_budget is not None and now + run.final_estimate() >= time_budget
+            stale = closing and iteration - run.estimated_at > ESTIMATE_AGE
+            elapsed, signum, periodic, final_cost, stale = distributed.from_main(
+                world, now, stop.signum or 0, (periodic and run.may_evaluate(now)) or stale,
+                run.final_estimate(), stale)
             stop.signum = int(signum) or None
             anneal_learning_rate(state, iteration, elapsed, time_budget)
-            out_of_time = time_budget is not None and elapsed >= time_budget
+            out_of_time = (time_budget is not None and elapsed + final_cost >= time_budget
+                           and not stale)
             reached = False
-            if periodic or iteration == preset.iterations or out_of_time:
-                renders, reached = run.evaluate_at(iteration, target_psnr, world)
+            last = iteration == preset.iterations or out_of_time
+            if periodic or last:
+                renders, reached = run.evaluate_at(iteration, target_psnr, world, full=last)
             elif time.perf_counter() - run.saved_at >= checkpoint_every:
                 run.save(iteration)
             _show(bar, run, iteration, loss, time_budget)
@@ -309,8 +374,11 @@ def train_scene(
     bar.close()
     seconds = run.elapsed()
     mean, per_view = run.last
-    if not renders and main:  # resumed at the end already: evaluate once for the report
+    if main and not renders:  # resumed at the end already: evaluate once for the report
         mean, per_view, renders = run.evaluate()
+    elif main and not run.last_full:  # --target-psnr reached at a progress evaluation
+        mean, per_view, renders = run.evaluate()
+        run.record(iteration, mean, per_view)
     state.model.eval()
     return SceneFitResult(model=state.model.cpu(), test_psnr=mean, per_view=per_view,
                           curve=run.curve, time_curve=run.time_curve, seconds=seconds,
@@ -321,9 +389,9 @@ def _progress_bar(run: _Run, preset: ScenePreset, time_budget: float | None, pro
     """Iterations out of the preset's, or under a time budget seconds out of the budget (the
     iteration count is then in the postfix): either way the time left it shows is right."""
     if time_budget is None:
-        return tqdm(desc=f"nerf {preset.name}", unit="it", disable=not progress,
+        return progress_bar(desc=f"nerf {preset.name}", unit="it", disable=not progress,
                     dynamic_ncols=True, initial=run.start_iteration, total=preset.iterations)
-    return tqdm(desc=f"nerf {preset.name}", unit="s", disable=not progress, dynamic_ncols=True,
+    return progress_bar(desc=f"nerf {preset.name}", unit="s", disable=not progress, dynamic_ncols=True,
                 initial=min(run.seconds_before, time_budget), total=time_budget,
                 bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{remaining} left{postfix}]")
 
@@ -402,6 +470,16 @@ def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, 
     bounds, shrunk to the visual hull of the training views (`train_idx`) when there is one."""
     if preset.kind == "fast":
         center, radius = scene.scene_bounds()
+        if scene.scene_model is not None and scene.scene_model.warped:
+            index = np.arange(scene.n_views) if train_idx is None else train_idx
+            center, radius = warped_box(scene.scene_model, scene.poses[index],
+                                        scene.camera(index), scene.H, scene.W,
+                                        *depth_range(scene, preset))
+            resolutions = box_resolutions(radius, scene.H, scene.W, preset.n_samples,
+                                          len(preset.model.resolutions))
+            config = dataclasses.replace(preset.model, center=center, radius=radius,
+                                         resolutions=resolutions)
+            return "fast", FastField(config)
         config = dataclasses.replace(preset.model, center=tuple(float(c) for c in center),
                                      radius=float(radius))
         if train_idx is not None:
@@ -425,7 +503,7 @@ def write_scene_outputs(result: SceneFitResult, scene: Scene, holdout, out_dir,
                         plot_poses: bool = False) -> dict:
     """psnr.png, test_view.png, metrics.json (+ poses.png); checkpoint.pt is already written."""
     out_dir = Path(out_dir)
-    _, test_idx = split_views(scene.n_views, holdout)
+    _, test_idx = split_views(scene.n_views, holdout, scene.progress_views)
     plot_psnr_curves({"held-out mean": result.curve}, out_dir / "psnr.png",
                      title=f"Held-out PSNR ({len(test_idx)} views)")
     first = result.test_renders[0]

@@ -71,6 +71,10 @@ class ScenePreset:
     tv_weight: float = 0.0
     """Fast field: weight of a total-variation penalty on the feature grids (smooths cells
     the training rays leave unconstrained, which novel views would see as noise)."""
+    distortion_weight: float = 0.0
+    """Fast field: weight of mip-NeRF 360's distortion loss (`train.fast.distortion_loss`):
+    compact weights along each ray instead of fog, which real captures settle into otherwise
+    (and fog keeps every sample of a ray in the network's work)."""
     tv_cells: int = 2**15
     """Fast field: random cells per grid level that estimate the TV penalty each step."""
     random_background: bool = False
@@ -131,6 +135,26 @@ PRESETS: dict[str, ScenePreset] = {
                         eval_every=500, lr_decay=0.1, lr_warmup=100, precision="auto",
                         prune_below=1e-3, eval_share=0.1),
 }
+
+
+SCENE_MODEL_CHANGES: dict[tuple[str, str], dict] = {
+    # Forward-facing captures in NDC (t ∈ [0, 1] linear in disparity): 64 samples beat 128 in
+    # a fixed time (each step is cheaper, and a sample step already spans a fine depth at the
+    # near end), and the distortion loss turns the fog such scenes start as into surfaces,
+    # which early termination then skips behind (BENCHMARKS.md, "Session 12").
+    ("fast", "forward"): {"n_samples": 64, "distortion_weight": 0.01},
+}
+"""Preset fields that a scene model changes, per (preset, scene model kind), unless the
+command line sets them (`for_scene_model`)."""
+
+
+def for_scene_model(preset: ScenePreset, kind: str, given: set[str] = frozenset()
+                    ) -> tuple[ScenePreset, dict]:
+    """(preset with SCENE_MODEL_CHANGES of (preset.name, kind) applied to the fields not in
+    `given`, the changes made: field -> value)."""
+    changes = {field: value for field, value in
+               SCENE_MODEL_CHANGES.get((preset.name, kind), {}).items() if field not in given}
+    return dataclasses.replace(preset, **changes), changes
 
 
 def get_preset(name: str) -> ScenePreset:

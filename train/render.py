@@ -10,38 +10,45 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
+from export.format.progress import progress_bar
 
 from export.format.conventions import psnr
 from export.format.errors import UserError, check_writable
 from export.format.posefile import read_poses_file, render_camera, write_posed_npz
+from export.format.scene_model import SceneModel
 from train.checkpoint import build_model, load_checkpoint, scene_render_config
 from train.fast import render_rays
 from train.models import NerfMLP
 from train.rays import get_rays
 from train.rendering import RenderResult, one_forward_pass
+from train.scene_model import warp_rays
 
 
 @torch.no_grad()
 def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15,
-                device="cpu") -> RenderResult:
+                device="cpu", scene_model: SceneModel | None = None) -> RenderResult:
     """Render one view in fp32 without grad: the torch reference for every other renderer.
 
     pose: [4, 4] camera-to-world (OpenCV axes); intrinsics: [3, 3] K, pixel centres at
     integers. Returns a RenderResult of [H, W, ...] maps. The handout MLP goes through
     `one_forward_pass`; the fast field through `render_rays` (occupancy skipping, exact:
     skipped samples are the ones its occupancy grid rules out). chunk: samples per call.
+    scene_model: how rays are warped before sampling (`train.scene_model`; None: not at all);
+    near and far are then the warped space's.
     """
     model.eval()
     K = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32, device=device)
     c2w = torch.as_tensor(np.asarray(pose), dtype=torch.float32, device=device)
     if isinstance(model, NerfMLP):
-        return one_forward_pass(H, W, K, c2w, near, far, n_samples, model, chunksize=chunk)
+        return one_forward_pass(H, W, K, c2w, near, far, n_samples, model, chunksize=chunk,
+                                scene_model=scene_model)
     origins, directions = get_rays(H, W, K, c2w)
-    origins, directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    origins, directions, seen = warp_rays(scene_model, origins.reshape(-1, 3),
+                                          directions.reshape(-1, 3))
     rays_per_chunk = max(1, chunk // n_samples)
-    parts = [render_rays(model, o, d, near, far, n_samples)
-             for o, d in zip(origins.split(rays_per_chunk), directions.split(rays_per_chunk))]
+    parts = [render_rays(model, o, d, near, far, n_samples, view_directions=v)
+             for o, d, v in zip(origins.split(rays_per_chunk), directions.split(rays_per_chunk),
+                                seen.split(rays_per_chunk))]
     return RenderResult(**{
         name: torch.cat([getattr(p, name) for p in parts])
         .reshape(H, W, *getattr(parts[0], name).shape[1:])
@@ -71,10 +78,11 @@ def render_poses_file(checkpoint, poses_path, out_path, chunk=2**15, device="cpu
     K, (H, W) = render_camera(data, render_config["intrinsics"],
                               (render_config["height"], render_config["width"]))
     images, depth, opacity, scores = [], [], [], []
-    for i, pose in enumerate(tqdm(data["poses"], desc="render", unit="view",
+    for i, pose in enumerate(progress_bar(data["poses"], desc="render", unit="view",
                                   disable=not progress)):
         r = render_view(model, pose, K, H, W, render_config["near"], render_config["far"],
-                        render_config["n_samples"], chunk, device)
+                        render_config["n_samples"], chunk, device,
+                        SceneModel.from_dict(render_config["scene_model"]))
         images.append(r.rgb.cpu().numpy())
         depth.append(r.depth.cpu().numpy())
         opacity.append(r.opacity.cpu().numpy())

@@ -10,6 +10,7 @@ from export.format.conventions import LAST_DELTA
 from train.encoding import positional_encoding
 from train.rays import get_rays
 from train.sampling import stratified_sampling
+from train.scene_model import warp_rays
 
 DEFAULT_CHUNK = 2**15
 
@@ -101,23 +102,28 @@ def one_forward_pass(
     num_d_frequencies: int | None = None,
     chunksize: int = DEFAULT_CHUNK,
     perturb: bool = False,
+    scene_model=None,
 ) -> RenderResult:
     """Render one H×W view: rays -> stratified samples -> chunked MLP -> compositing.
 
     intrinsics: [3, 3]; pose: [4, 4] camera-to-world. `model(encoded_points, encoded_dirs)`
     returns (rgb [n, 3], sigma [n]). Frequencies default to `model.config`'s.
     Returns a RenderResult with rgb [H, W, 3], depth and opacity [H, W]. Wrap the call in
-    `torch.no_grad()` to render without building a graph.
+    `torch.no_grad()` to render without building a graph. scene_model: the rays are warped
+    before sampling (`train.scene_model.warp_rays`; near, far then the warped space's), the
+    network seeing the world directions.
     """
     config = getattr(model, "config", None)
     num_x_frequencies = config.pos_frequencies if num_x_frequencies is None else num_x_frequencies
     num_d_frequencies = config.dir_frequencies if num_d_frequencies is None else num_d_frequencies
     ray_origins, ray_directions = get_rays(H, W, intrinsics, pose)
+    ray_origins, ray_directions, view_directions = warp_rays(scene_model, ray_origins,
+                                                             ray_directions)
     ray_points, depths = stratified_sampling(
         ray_origins, ray_directions, near, far, n_samples, perturb=perturb
     )
     point_chunks, dir_chunks = get_batch(
-        ray_points, ray_directions, num_x_frequencies, num_d_frequencies, chunksize
+        ray_points, view_directions, num_x_frequencies, num_d_frequencies, chunksize
     )
     rgb_chunks, sigma_chunks = [], []
     for points, dirs in zip(point_chunks, dir_chunks):

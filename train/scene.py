@@ -11,6 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from export.format.conventions import scene_radius
+from export.format.scene_model import SceneModel
+
+DEFAULT_HOLDOUT_COUNT = 5
+"""Views a run holds out for its progress curve when --holdout names none."""
 
 
 @dataclass
@@ -46,6 +50,16 @@ class Scene:
     data_from_world: np.ndarray | None = None
     """[4, 4] similarity from this scene's world frame to the data file's (the loader's scale and
     offset undone; `export.format.conventions.to_data_frame`); None: the identity."""
+    scene_model: SceneModel | None = None
+    """How rays are warped before sampling (export/format/scene_model.py); None: not at all
+    (an object in a box). With a warp, `near` and `far` bound the samples in warped space."""
+    progress_views: int = DEFAULT_HOLDOUT_COUNT
+    """Views held out of training for the progress curve when --holdout names none: data
+    with a test split of its own (LLFF: every 8th view) keeps all but one view of its train
+    split for training."""
+    depth_bounds: np.ndarray | None = None
+    """[N, 2] (near, far) of the content each view sees, in world units, where the data gives
+    them (LLFF's bounds); None otherwise."""
 
     @property
     def H(self) -> int:

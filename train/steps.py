@@ -25,6 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from export.format.scene_model import SceneModel
 from train import distributed
 from train.distributed import SINGLE, World
 from train.encoding import positional_encoding
@@ -36,6 +37,7 @@ from train.rays import get_rays, jitter_in_pixel
 from train.rendering import one_forward_pass, volumetric_rendering
 from train.sampling import stratified_sampling
 from train.scene import Scene
+from train.scene_model import warp_rays
 
 
 @dataclass
@@ -81,6 +83,9 @@ class TrainState:
     ray_streams: list[torch.Generator] | None = None
     """The generators a ray batch is drawn from, one share each (None: [generator]); a
     single process given several draws what that many ranks would draw together."""
+    scene_model: SceneModel | None = None
+    """How the rays are warped before sampling (`train.scene_model`); `origins` and
+    `directions` are the world rays, warped batch by batch (None: not at all)."""
 
 
 def make_state(scene: Scene, train_idx: np.ndarray, model: torch.nn.Module,
@@ -98,7 +103,8 @@ def make_state(scene: Scene, train_idx: np.ndarray, model: torch.nn.Module,
                        poses=poses, images=images,
                        background=torch.tensor(scene.background, dtype=torch.float32,
                                                device=device),
-                       random_background=preset.random_background)
+                       random_background=preset.random_background,
+                       scene_model=scene.scene_model)
     if preset.random_background:
         state.alphas = torch.as_tensor(alpha, device=device).reshape(-1)
     if preset.rays_per_batch is not None or preset.kind == "fast":
@@ -154,7 +160,8 @@ def whole_image_step(state: TrainState, iteration: int) -> float:
     with autocast(preset.precision, state.device):
         result = one_forward_pass(state.H, state.W, state.intrinsics[pick], state.poses[pick],
                                   state.near, state.far, preset.n_samples, state.model,
-                                  chunksize=preset.chunk, perturb=preset.perturb)
+                                  chunksize=preset.chunk, perturb=preset.perturb,
+                                  scene_model=state.scene_model)
     pixels = state.H * state.W
     index = torch.arange(pick * pixels, (pick + 1) * pixels, device=state.device)
     prediction, target = over_background(state, result.rgb.float().reshape(-1, 3),
@@ -167,10 +174,11 @@ def ray_batch_step(state: TrainState, iteration: int) -> float:
     """`rays_per_batch` random rays drawn across all training images, through the MLP."""
     preset, cfg = state.preset, state.model.config
     index = _draw(state, state.colours.shape[0]).to(state.device)
-    origins, directions = state.origins[index], state.directions[index]
+    origins, directions, seen = warp_rays(state.scene_model, state.origins[index],
+                                          state.directions[index])
     points, depths = stratified_sampling(origins, directions, state.near, state.far,
                                          preset.n_samples, perturb=preset.perturb)
-    unit = directions / torch.linalg.vector_norm(directions, dim=-1, keepdim=True)
+    unit = seen / torch.linalg.vector_norm(seen, dim=-1, keepdim=True)
     unit = unit.unsqueeze(-2).expand_as(points)
     with autocast(preset.precision, state.device):
         rgb, sigma = state.model(positional_encoding(points.reshape(-1, 3), cfg.pos_frequencies),
@@ -192,16 +200,20 @@ def fast_field_step(state: TrainState, iteration: int) -> float:
         view = index // (state.H * state.W)
         directions = jitter_in_pixel(directions, state.poses[view], state.intrinsics[view],
                                      state.generator)
-    result = render_rays(field, state.origins[index], directions, state.near, state.far,
+    origins, directions, seen = warp_rays(state.scene_model, state.origins[index], directions)
+    losses = {} if preset.distortion_weight > 0 else None
+    result = render_rays(field, origins, directions, state.near, state.far,
                          preset.n_samples, perturb=preset.perturb, generator=state.generator,
                          autocast=autocast(preset.precision, state.device),
-                         intermediates=False, prune_below=preset.prune_below)
-    penalty = None
+                         intermediates=False, prune_below=preset.prune_below,
+                         view_directions=seen, losses=losses)
+    penalty = None if losses is None else preset.distortion_weight * losses["distortion"]
     if state.background_ray is not None:
         # a background pixel's ray should cross nothing; against a black background a black,
         # half-opaque fog fits its colour just as well but hides the object from other
         # views: penalise its opacity (L1)
-        penalty = preset.background_opacity * (result.opacity * state.background_ray[index]).mean()
+        opacity = preset.background_opacity * (result.opacity * state.background_ray[index]).mean()
+        penalty = opacity if penalty is None else penalty + opacity
     if preset.tv_weight > 0:
         tv = preset.tv_weight * field.total_variation(preset.tv_cells, state.generator)
         penalty = tv if penalty is None else penalty + tv

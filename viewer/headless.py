@@ -201,7 +201,7 @@ def render_poses(model, poses, out: Path, width=None, height=None,
     width/height rescale them. Prints per-view PSNR when the file has images.
     Returns {"images", "depth", "opacity", "psnr" (list or None)}.
     """
-    from tqdm.auto import tqdm  # here: slow to import, and only these two renders show bars
+    from export.format.progress import progress_bar  # here: tqdm is slow to import, and only these renders show bars
 
     metadata = model.metadata
     data = poses if isinstance(poses, dict) else read_poses_file(
@@ -224,7 +224,7 @@ def render_poses(model, poses, out: Path, width=None, height=None,
     with HeadlessRenderer(model, settings) as renderer, \
             (atomic_folder(out, stale="view_[0-9][0-9][0-9]*.png") if to_folder
              else contextlib.nullcontext()) as folder:
-        for i, pose in enumerate(tqdm(data["poses"], desc="render", unit="view",
+        for i, pose in enumerate(progress_bar(data["poses"], desc="render", unit="view",
                                       disable=not progress)):
             frame = renderer.render(pose, target_hw[0], target_hw[1], K)
             images.append(frame.rgb)
@@ -258,7 +258,7 @@ def render_turntable(model, frames: int, out: Path, width=None, height=None, azi
     """`frames` views on a full circle about the scene's up axis around scene_center, at the
     first training pose's elevation and distance (or the given ones), starting at its azimuth
     (or `azimuth`), written as a GIF or MP4. Returns the file written."""
-    from tqdm.auto import tqdm  # as in render_poses
+    from export.format.progress import progress_bar  # as in render_poses
 
     if frames < 1:
         raise UserError(f"--turntable needs at least 1 frame, got {frames}")
@@ -271,7 +271,7 @@ def render_turntable(model, frames: int, out: Path, width=None, height=None, azi
     _check_memory(model, settings, height, width, 3 * frames)  # every frame's uint8 picture
     pictures = []
     with HeadlessRenderer(model, settings) as renderer:
-        for k in tqdm(range(frames), desc="turntable", unit="frame", disable=not progress):
+        for k in progress_bar(range(frames), desc="turntable", unit="frame", disable=not progress):
             camera.azimuth = start + 360.0 * k / frames
             frame = renderer.render(camera.pose(), height, width)
             pictures.append(to_uint8(frame_picture(frame, view, renderer.pipeline.near,
@@ -310,7 +310,7 @@ def render_camera_path(model, path, out: Path, views=("rgb",),
     each of `views` (VIEWS), written as GIF/MP4 videos at path.fps or as PNG frames in a
     folder (`path_outputs`). settings: None is RenderSettings() (the exact render). Returns
     the files written (the folder for frames)."""
-    from tqdm.auto import tqdm  # as in render_poses
+    from export.format.progress import progress_bar  # as in render_poses
 
     settings = RenderSettings() if settings is None else settings
     height, width = path.hw
@@ -328,7 +328,7 @@ def render_camera_path(model, path, out: Path, views=("rgb",),
             (atomic_folder(out, stale=frame_names) if to_folder
              else contextlib.nullcontext()) as folder:
         near, far = renderer.pipeline.near, renderer.pipeline.far
-        for i in tqdm(range(len(path)), desc="camera path", unit="frame",
+        for i in progress_bar(range(len(path)), desc="camera path", unit="frame",
                       disable=not progress):
             frame = renderer.render(path.poses[i], height, width, path.intrinsics[i])
             for view, target in targets:

@@ -41,6 +41,7 @@ from export.format.conventions import view_intrinsics
 from export.format.errors import check_memory
 from export.format.occupancy import OccupancyGrid
 from export.format.runtime import DEFAULT_CHUNK, default_threads
+from export.format.scene_model import SceneModel
 from viewer.bake import cached_occupancy
 from viewer.camera import MAX_ELEVATION, OrbitCamera
 from viewer.rays import get_rays, sample_points, stratified_depths
@@ -235,11 +236,14 @@ class DenseInfer:
         self.network = network
         self.depths = np.asarray(depths, dtype=np.float32)
 
-    def infer_rays(self, origins: np.ndarray, directions: np.ndarray, times=None):
-        """origins, directions [n_rays, 3] -> rgb [n_rays·N, 3], sigma [n_rays·N]."""
+    def infer_rays(self, origins: np.ndarray, directions: np.ndarray, times=None,
+                   view_directions=None):
+        """origins, directions [n_rays, 3] -> rgb [n_rays·N, 3], sigma [n_rays·N];
+        view_directions [n_rays, 3]: what the network sees (None: `directions`)."""
         start = time.perf_counter()
         points = sample_points(origins, directions, self.depths)
-        sample_dirs = np.broadcast_to(directions[:, None, :], points.shape)
+        seen = directions if view_directions is None else view_directions
+        sample_dirs = np.broadcast_to(seen[:, None, :], points.shape)
         points = points.reshape(-1, 3)
         sample_dirs = np.ascontiguousarray(sample_dirs).reshape(-1, 3)
         middle = time.perf_counter()
@@ -357,6 +361,7 @@ class ScenePipeline:
         self.K = np.asarray(metadata["intrinsics"], dtype=np.float64)
         self.background = tuple(float(c) for c in metadata.get("background", (0.0, 0.0, 0.0)))
         self.depths = stratified_depths(self.n_samples, self.near, self.far)
+        self.scene_model = SceneModel.from_dict(metadata.get("scene_model"))
         if occupancy is None and not early_stop:
             self.infer = DenseInfer(network, self.depths)
         else:
@@ -390,24 +395,26 @@ class ScenePipeline:
         start = time.perf_counter()
         K = self.intrinsics(height, width) if K is None else np.asarray(K, dtype=np.float64)
         origins, directions = get_rays(height, width, K, pose)
-        origins, directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
+        origins, directions, seen = self.scene_model.warp_rays(origins.reshape(-1, 3),
+                                                               directions.reshape(-1, 3))
         setup = time.perf_counter() - start
         step = rays_per_block or self.rays_per_block()
         n_rays, n_samples = height * width, self.n_samples
         if hasattr(self.infer, "prepare"):
-            yield from self._overlapped_blocks(origins, directions, step, setup)
+            yield from self._overlapped_blocks(origins, directions, seen, step, setup)
             return
         for first in range(0, n_rays, step):
             times = StageTimes(rays=setup)
             setup = 0.0
             stop = min(first + step, n_rays)
-            rgb, sigma = self.infer.infer_rays(origins[first:stop], directions[first:stop], times)
+            rgb, sigma = self.infer.infer_rays(origins[first:stop], directions[first:stop], times,
+                                               seen[first:stop])
             n_block = stop - first
             yield SampleBlock(first, np.asarray(rgb, np.float32).reshape(n_block, n_samples, 3),
                               np.asarray(sigma, np.float32).reshape(n_block, n_samples),
                               self.depths, times)
 
-    def _overlapped_blocks(self, origins, directions, step: int, setup: float):
+    def _overlapped_blocks(self, origins, directions, seen, step: int, setup: float):
         """Packed blocks of a skipping infer (viewer.skipping.SkippingInfer), the numpy half of
         the next block (`prepare`: its candidate samples, single-threaded) built in a helper
         thread while the network runs on this one (`evaluate`), which would otherwise leave a
@@ -419,7 +426,8 @@ class ScenePipeline:
         def prepare(first):
             start = time.perf_counter()
             prepared = self.infer.prepare(origins[first:first + step],
-                                          directions[first:first + step])
+                                          directions[first:first + step],
+                                          seen[first:first + step])
             return prepared, time.perf_counter() - start
 
         pool = _pool(1, "nerf-onnx-prepare")

@@ -109,13 +109,16 @@ class SkippingInfer:
                              lambda part: directions[ray[part], sample[part]])
         return packed.dense(N)
 
-    def infer_rays(self, origins: np.ndarray, directions: np.ndarray, times=None):
+    def infer_rays(self, origins: np.ndarray, directions: np.ndarray, times=None,
+                   view_directions=None):
         """The same as `self(sample_points(origins, directions, depths), ...)`, for whole rays:
         origins, directions [n_rays, 3] -> rgb [n_rays·N, 3], sigma [n_rays·N]
         (`infer_packed` scattered into the dense layout)."""
-        return self.infer_packed(origins, directions, times).dense(self.n_samples)
+        return self.infer_packed(origins, directions, times, view_directions).dense(
+            self.n_samples)
 
-    def infer_packed(self, origins: np.ndarray, directions: np.ndarray, times=None) -> Packed:
+    def infer_packed(self, origins: np.ndarray, directions: np.ndarray, times=None,
+                     view_directions=None) -> Packed:
         """The evaluated samples of whole rays: origins, directions [n_rays, 3] -> Packed
         (`evaluate(prepare(...))`).
 
@@ -123,14 +126,16 @@ class SkippingInfer:
         only a few percent reach the network; the points it does build are the same float32
         o + t·d, bit for bit. times (a viewer.pipeline.StageTimes): the whole call is added to
         times.inference (building the occupied samples is part of skipping them).
+        view_directions: [n_rays, 3] what the network sees (a warped scene's world directions,
+        export.format.scene_model); None: `directions`.
         """
         start = time.perf_counter()
-        packed = self.evaluate(self.prepare(origins, directions))
+        packed = self.evaluate(self.prepare(origins, directions, view_directions))
         if times is not None:
             times.inference += time.perf_counter() - start
         return packed
 
-    def prepare(self, origins, directions) -> tuple:
+    def prepare(self, origins, directions, view_directions=None) -> tuple:
         """The numpy half of `infer_packed`: the candidate samples of the rays (those in
         occupied cells, or all), for `evaluate`. Touches nothing `evaluate` changes, so the
         pipeline builds the next block's while the network runs on this one's."""
@@ -143,7 +148,9 @@ class SkippingInfer:
         else:
             ray, sample = np.divmod(np.arange(n_rays * N), N)
             points = self._points(origins, directions, ray, sample)
-        return n_rays, ray, sample, points, directions
+        seen = directions if view_directions is None else np.asarray(
+            view_directions, np.float32).reshape(-1, 3)
+        return n_rays, ray, sample, points, seen
 
     def evaluate(self, prepared: tuple) -> Packed:
         """The network half of `infer_packed` on what `prepare` returned."""

@@ -34,6 +34,10 @@ Keys:
     data_from_world   scene   [4][4] similarity from the model's world frame to the data file's
                               (the loader's scale and offset undone; default the identity):
                               `conventions.to_data_frame`
+    scene_model       scene   how rays are warped before sampling: {"kind": "object"} or
+                              {"kind": "forward", "ndc_scale", "near_plane"}
+                              (export/format/scene_model.py; absent: object); near, far are
+                              then the warped space's
     image_size        image   [H, W]
     psnr              image   metrics["psnr"] in dB, or null
 """
@@ -50,6 +54,7 @@ import numpy as np
 
 from export.format.conventions import scene_radius
 from export.format.errors import UserError
+from export.format.scene_model import SceneModel
 
 FORMAT_VERSION = 1
 
@@ -173,6 +178,7 @@ def build_metadata(kind: str, model_config: dict, render_config: dict,
             scene_center=center.tolist(), scene_radius=radius,
             background=render_config.get("background", [0.0, 0.0, 0.0]),
             data_from_world=render_config.get("data_from_world", np.eye(4).tolist()),
+            scene_model=render_config.get("scene_model", SceneModel().to_dict()),
             test_psnr=_metric(metrics, "test_psnr"))
         if occupancy is not None:
             metadata["occupancy"] = occupancy
@@ -225,6 +231,8 @@ def validate(metadata: dict, source: str) -> dict:
     if abs(np.linalg.det(T[:3, :3])) < 1e-12 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
         raise UserError(f"{source}: 'data_from_world' must be an invertible similarity with "
                         f"bottom row 0 0 0 1")
+    # files from before the key hold objects; a reader gets the checked, normalised dict
+    metadata["scene_model"] = SceneModel.from_dict(metadata.get("scene_model"), source).to_dict()
     return metadata
 
 

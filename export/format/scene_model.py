@@ -1,0 +1,182 @@
+"""Scene models: how a capture's space is laid out for sampling. The numpy home (the torch one
+is `train/scene_model.py`; tests tie the two).
+
+A scene model is data, named in a checkpoint's render_config and the ONNX metadata
+(`scene_model`), and applied at one place: to the rays, right after they are built from a
+camera, before any sample is placed (training, the torch reference renderer, the viewer's
+pipeline, its skipping and bake). Everything downstream (stratified depths t ∈ [near, far],
+points o + t·d, the occupancy grid, the fast field's box, the compositor's δ) works in the
+warped space unchanged, and the network sees each ray's world direction (`view_directions`):
+
+    object   no warp: an object in a box (the visual hull's scenes). Rays are the camera's.
+    forward  forward-facing captures (LLFF): normalised device coordinates of a reference
+             camera looking down +z in the model's world frame (x right, y down, OpenCV axes),
+             as NeRF does for LLFF (Mildenhall et al. 2020, appendix C), in OpenCV axes:
+
+                 x' = ax·x/z,  y' = ay·y/z,  z' = 1 − 2n/z,   ax = 2fx/W, ay = 2fy/H
+
+             which sends the frustum z ∈ [n, ∞) to z' ∈ [−1, 1). A ray o + s·d (o moved onto
+             the near plane z = n first) is a straight line in this space,
+             o' + t·d' with t ∈ [0, 1):
+
+                 o' = (ax·ox/oz, ay·oy/oz, 1 − 2n/oz)
+                 d' = (ax·(dx/dz − ox/oz), ay·(dy/dz − oy/oz), 2n/oz)
+
+             so stratified t between near = 0 and far = 1 are samples linear in disparity
+             (1/z), dense near the cameras and reaching infinity: the room behind the object
+             is inside the model instead of painted on the walls of a box.
+
+The loaders choose the model (`train.data`): LLFF folders are `forward`, in a world frame
+normalised so that the mean camera sits at the origin looking down +z with the nearest depth
+bound at 1/NEAR_PLANE_MARGIN (the rule, `forward_normalisation`), recorded as data_from_world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from export.format.errors import UserError
+
+OBJECT = "object"
+FORWARD = "forward"
+KINDS = (OBJECT, FORWARD)
+
+NEAR_PLANE = 1.0
+"""z of the NDC near plane in a forward scene's normalised frame (NeRF's `near = 1.`)."""
+NEAR_PLANE_MARGIN = 0.75
+"""The normalisation scales a forward capture so that its nearest depth bound lands at
+NEAR_PLANE / NEAR_PLANE_MARGIN: the near plane lies a quarter in front of the nearest content
+(NeRF's LLFF loader: `sc = 1 / (bds.min() · 0.75)`)."""
+MIN_FORWARD_DZ = 1e-6
+"""Smallest z component of a forward scene's ray direction: a ray that does not go forward
+(away from the near plane) has no NDC image; it is bent to run (almost) parallel to it."""
+
+
+@dataclass(frozen=True)
+class SceneModel:
+    """How rays are warped before sampling (module docstring). kind: one of KINDS."""
+
+    kind: str = OBJECT
+    ndc_scale: tuple[float, float] = (1.0, 1.0)
+    """forward: (ax, ay) = (2·fx / W, 2·fy / H) of the reference camera."""
+    near_plane: float = NEAR_PLANE
+    """forward: n, the z of the near plane in the model's world frame."""
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"scene model must be one of {KINDS}, got {self.kind!r}")
+
+    @property
+    def warped(self) -> bool:
+        return self.kind != OBJECT
+
+    @property
+    def sample_range(self) -> tuple[float, float] | None:
+        """(near, far) of the samples in warped space; None: the scene's own depth bounds."""
+        return (0.0, 1.0) if self.kind == FORWARD else None
+
+    # -- files ----------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        if self.kind == OBJECT:
+            return {"kind": OBJECT}
+        return {"kind": self.kind, "ndc_scale": [float(a) for a in self.ndc_scale],
+                "near_plane": float(self.near_plane)}
+
+    @classmethod
+    def from_dict(cls, value, source: str = "model") -> "SceneModel":
+        """The scene model a render_config / metadata records (None: object, as every file
+        from before the key). UserError naming `source` for anything else."""
+        if value is None:
+            return cls()
+        try:
+            kind = value["kind"]
+            if kind == OBJECT:
+                return cls()
+            if kind == FORWARD:
+                ax, ay = (float(a) for a in value["ndc_scale"])
+                near_plane = float(value["near_plane"])
+                if not (ax > 0 and ay > 0 and near_plane > 0):
+                    raise ValueError("ndc_scale and near_plane must be positive")
+                return cls(FORWARD, (ax, ay), near_plane)
+            raise ValueError(f"unknown kind {kind!r} (known: {', '.join(KINDS)})")
+        except (KeyError, TypeError, ValueError) as error:
+            raise UserError(f"{source}: bad 'scene_model' {value!r}: {error}") from None
+
+    # -- rays -----------------------------------------------------------------------------
+    def warp_rays(self, origins, directions):
+        """(origins', directions', view_directions), each [..., 3] float32: the rays to sample
+        (t between `sample_range`), and the world directions the network sees.
+
+        origins, directions: [..., 3] world rays (directions not normalised)."""
+        origins = np.asarray(origins, np.float32)
+        directions = np.asarray(directions, np.float32)
+        if self.kind == OBJECT:
+            return origins, directions, directions
+        o = origins.astype(np.float64)
+        d = directions.astype(np.float64)
+        dz = np.maximum(d[..., 2], MIN_FORWARD_DZ)
+        n = self.near_plane
+        shift = (n - o[..., 2]) / dz  # onto the near plane z = n
+        ox = o[..., 0] + shift * d[..., 0]
+        oy = o[..., 1] + shift * d[..., 1]
+        ax, ay = self.ndc_scale
+        warped_o = np.stack((ax * ox / n, ay * oy / n, np.full_like(ox, -1.0)), axis=-1)
+        warped_d = np.stack((ax * (d[..., 0] / dz - ox / n), ay * (d[..., 1] / dz - oy / n),
+                             np.full_like(ox, 2.0)), axis=-1)
+        return warped_o.astype(np.float32), warped_d.astype(np.float32), directions
+
+    def warp_points(self, points) -> np.ndarray:
+        """World points [..., 3] -> warped space (forward: z must exceed 0)."""
+        points = np.asarray(points, np.float64)
+        if self.kind == OBJECT:
+            return points
+        ax, ay = self.ndc_scale
+        z = points[..., 2]
+        return np.stack((ax * points[..., 0] / z, ay * points[..., 1] / z,
+                         1.0 - 2.0 * self.near_plane / z), axis=-1)
+
+    def unwarp_points(self, points) -> np.ndarray:
+        """The inverse of `warp_points`: warped points [..., 3] (forward: z' < 1) -> world."""
+        points = np.asarray(points, np.float64)
+        if self.kind == OBJECT:
+            return points
+        ax, ay = self.ndc_scale
+        z = 2.0 * self.near_plane / (1.0 - points[..., 2])
+        return np.stack((points[..., 0] * z / ax, points[..., 1] * z / ay, z), axis=-1)
+
+
+def forward_normalisation(poses, near_bounds) -> tuple[np.ndarray, float]:
+    """(world_from_data [4, 4] similarity, scale) for a forward-facing capture.
+
+    poses: [N, 4, 4] camera-to-world in the data file's frame, OpenCV axes; near_bounds: [N]
+    the views' nearest content depths (LLFF's bounds). The rule: the origin at the mean camera
+    centre; +z along the mean viewing direction, −y along the cameras' mean up made orthogonal
+    to it, x = y × z; then every length × scale with scale = NEAR_PLANE / (NEAR_PLANE_MARGIN ·
+    min(near_bounds)), so the nearest content is at z ≈ 1.33 and the NDC near plane at 1.
+    """
+    poses = np.asarray(poses, np.float64)
+    near = float(np.min(near_bounds))
+    if not near > 0:
+        raise UserError(f"a forward-facing scene needs positive near bounds, got {near}")
+    centre = poses[:, :3, 3].mean(axis=0)
+    forward = poses[:, :3, 2].mean(axis=0)
+    forward /= np.linalg.norm(forward)
+    down = poses[:, :3, 1].mean(axis=0)
+    down -= forward * (down @ forward)
+    down /= np.linalg.norm(down)
+    right = np.cross(down, forward)
+    rotation = np.stack((right, down, forward), axis=1)  # model axes in the data frame
+    scale = NEAR_PLANE / (NEAR_PLANE_MARGIN * near)
+    world_from_data = np.eye(4)
+    world_from_data[:3, :3] = scale * rotation.T
+    world_from_data[:3, 3] = -scale * rotation.T @ centre
+    return world_from_data, scale
+
+
+def forward_scene_model(K, height: int, width: int) -> SceneModel:
+    """The forward scene model of a reference camera K [3, 3] for images height × width."""
+    K = np.asarray(K, np.float64)
+    return SceneModel(FORWARD, (float(2.0 * K[0, 0] / width), float(2.0 * K[1, 1] / height)),
+                      NEAR_PLANE)

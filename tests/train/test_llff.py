@@ -1,0 +1,164 @@
+"""train/llff.py: LLFF folders on hand-made fixtures (poses_bounds.npy + images_N/), the
+every-8th-view split, the forward normalisation, and the bad inputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from export.format.conventions import pose_to_data_frame
+from export.format.errors import UserError
+from export.format.scene_model import FORWARD, NEAR_PLANE, NEAR_PLANE_MARGIN
+from train.data import load_scene
+from train.llff import llff_split, load_llff
+
+FULL_H, FULL_W, FOCAL = 40, 60, 50.0
+
+
+def llff_rows(n_views: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(rows [n, 17] of a poses_bounds.npy, the same cameras as OpenCV c2w [n, 4, 4]): cameras
+    on a small arc looking roughly along world −y (an arbitrary frame, so the normalisation has
+    work to do), LLFF's [down, right, backwards] columns."""
+    rng = np.random.default_rng(seed)
+    rows, poses = [], []
+    for i in range(n_views):
+        yaw = 0.15 * (i / max(n_views - 1, 1) - 0.5) + 0.01 * rng.normal()
+        forward = np.array([np.sin(yaw), -np.cos(yaw), 0.05 * rng.normal()])
+        forward /= np.linalg.norm(forward)
+        down = np.array([0.0, 0.0, -1.0])
+        down -= forward * (down @ forward)
+        down /= np.linalg.norm(down)
+        right = np.cross(down, forward)
+        R_cv = np.stack((right, down, forward), axis=1)
+        centre = np.array([3.0 + 0.5 * i / n_views, 2.0, 1.0]) + 0.05 * rng.normal(size=3)
+        R_llff = np.stack((down, right, -forward), axis=1)  # LLFF's [down, right, backwards]
+        matrix = np.concatenate([R_llff, centre[:, None], [[FULL_H], [FULL_W], [FOCAL]]], 1)
+        rows.append(np.concatenate([matrix.reshape(-1), [2.0 + 0.1 * i, 9.0]]))
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = R_cv, centre
+        poses.append(pose)
+    return np.array(rows), np.array(poses)
+
+
+def write_llff(root: Path, n_views: int = 10, factors=(2,), full: bool = False,
+               rows: np.ndarray | None = None) -> tuple[Path, np.ndarray]:
+    """An LLFF folder with images_<factor>/ (and images/ when `full`) of n_views PNGs whose
+    colour encodes the view index; returns (folder, the OpenCV poses)."""
+    root.mkdir(parents=True, exist_ok=True)
+    made, poses = llff_rows(n_views)
+    np.save(root / "poses_bounds.npy", made if rows is None else rows)
+    for factor in ((1,) if full else ()) + tuple(factors):
+        folder = root / ("images" if factor == 1 else f"images_{factor}")
+        folder.mkdir(exist_ok=True)
+        for i in range(n_views):
+            pixels = np.full((FULL_H // factor, FULL_W // factor, 3), 10 * i, np.uint8)
+            Image.fromarray(pixels).save(folder / f"IMG_{i:03d}.png")
+    return root, poses
+
+
+def test_the_split_is_every_eighth_view():
+    assert llff_split(20, "test").tolist() == [0, 8, 16]
+    assert llff_split(20, "train").tolist() == [i for i in range(20) if i % 8]
+    assert llff_split(3, "all").tolist() == [0, 1, 2]
+    with pytest.raises(UserError, match="val"):
+        llff_split(20, "val")
+
+
+def test_views_intrinsics_and_split(tmp_path):
+    root, _ = write_llff(tmp_path / "llff", n_views=10)
+    train = load_scene(root, downscale=2)
+    test = load_scene(root, downscale=2, split="test")
+    assert train.names == [f"IMG_{i:03d}" for i in range(10) if i % 8]
+    assert test.names == ["IMG_000", "IMG_008"]
+    # the images are the files of those views (colour 10·i)
+    np.testing.assert_allclose(test.images[1, 0, 0], [80 / 255] * 3, atol=1e-6)
+    assert train.images.shape == (8, FULL_H // 2, FULL_W // 2, 3)
+    # hwf's focal at full size, halved; the principal point at the centre, pixel centres at
+    # integers (the file's W/2 − ½)
+    np.testing.assert_allclose(train.intrinsics, [[FOCAL / 2, 0, FULL_W / 4 - 0.5],
+                                                  [0, FOCAL / 2, FULL_H / 4 - 0.5],
+                                                  [0, 0, 1]], rtol=1e-6)
+    assert train.scene_model.kind == FORWARD and (train.near, train.far) == (0.0, 1.0)
+    np.testing.assert_allclose(train.scene_model.ndc_scale, [2 * 25 / 30, 2 * 25 / 20],
+                               rtol=1e-6)
+    assert train.progress_views == 1
+
+
+def test_normalised_frame_and_data_from_world(tmp_path):
+    """Mean camera at the origin looking down +z, the nearest bound at 1/0.75, and
+    data_from_world taking every pose back to the file's own (LLFF axes converted)."""
+    root, file_poses = write_llff(tmp_path / "llff", n_views=10)
+    scene = load_llff(root, split="all", downscale=2)
+    centres = scene.poses[:, :3, 3]
+    np.testing.assert_allclose(centres.mean(axis=0), 0.0, atol=1e-6)
+    forward = scene.poses[:, :3, 2].mean(axis=0)
+    np.testing.assert_allclose(forward / np.linalg.norm(forward), [0, 0, 1], atol=1e-6)
+    assert scene.poses[:, :3, 1].mean(axis=0)[0] == pytest.approx(0.0, abs=1e-6)  # no roll
+    nearest = 2.0  # the smallest near bound of llff_rows
+    scale = NEAR_PLANE / (NEAR_PLANE_MARGIN * nearest)
+    np.testing.assert_allclose(scene.depth_bounds[:, 0].min(), scale * nearest, rtol=1e-6)
+    back = pose_to_data_frame(scene.poses, scene.data_from_world)
+    np.testing.assert_allclose(back, file_poses, atol=1e-5)
+
+
+def test_images_resized_when_images_n_is_missing(tmp_path):
+    root, _ = write_llff(tmp_path / "llff", n_views=9, factors=(), full=True)
+    scene = load_scene(root, downscale=4, split="test")
+    assert scene.images.shape == (2, FULL_H // 4, FULL_W // 4, 3)
+    np.testing.assert_allclose(scene.images[1], 80 / 255, atol=1e-6)
+    np.testing.assert_allclose(scene.intrinsics[0, 0], FOCAL / 4, rtol=1e-6)
+
+
+def test_fern_reads_as_the_protocol_says(shared_data):
+    fern = shared_data / "fern"
+    if not fern.is_dir():
+        pytest.skip("../shared/data/fern not found")
+    test = load_scene(fern, downscale=8, split="test")
+    assert test.names == ["image000", "image008", "image016"]
+    assert test.images.shape == (3, 378, 504, 3)
+    train = load_scene(fern, downscale=8)
+    assert train.n_views == 17
+
+
+@pytest.mark.parametrize("case, words", [
+    ("count", ["poses_bounds.npy", "10 rows", "9 images"]),
+    ("mixed", ["IMG_003.png", "one size"]),
+    ("no folder", ["--downscale 3", "images_3"]),
+    ("no images", ["no images/ folder", "--downscale 2"]),
+    ("shape", ["poses_bounds.npy", "[N, 17]"]),
+    ("bounds", ["view 0", "near < far"]),
+    ("size", ["--size", "--downscale"]),
+])
+def test_bad_inputs_are_one_line(tmp_path, case, words):
+    root, _ = write_llff(tmp_path / "llff", n_views=10)
+    kwargs = {"downscale": 2}
+    if case == "count":
+        (root / "images_2" / "IMG_009.png").unlink()
+    elif case == "mixed":
+        Image.fromarray(np.zeros((7, 9, 3), np.uint8)).save(root / "images_2" / "IMG_003.png")
+    elif case == "no folder":
+        kwargs = {"downscale": 3}
+    elif case == "no images":
+        kwargs = {}
+    elif case == "shape":
+        np.save(root / "poses_bounds.npy", np.zeros((10, 15)))
+    elif case == "bounds":
+        rows, _ = llff_rows(10)
+        rows[0, 15:] = [3.0, 1.0]
+        np.save(root / "poses_bounds.npy", rows)
+    elif case == "size":
+        kwargs = {"size": 16}
+    with pytest.raises(UserError) as error:
+        load_scene(root, split="all" if case == "mixed" else None, **kwargs)
+    message = str(error.value)
+    assert "\n" not in message
+    for word in words:
+        assert word in message, (word, message)
+
+
+def test_downscale_is_refused_for_other_data():
+    with pytest.raises(UserError, match="not an LLFF folder"):
+        load_scene("procedural", downscale=2)

@@ -1,0 +1,99 @@
+"""A forward-facing (NDC) scene through every renderer: the torch reference (train.render),
+the exported graph in the viewer's headless pipeline (numpy warp, occupancy skipping, the GLSL
+compositor) and the parity check of `nerf-export --check` agree on its warped rays."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from export.format.runtime import open_model
+from export.format.scene_model import forward_normalisation, forward_scene_model
+from export.onnx_export import export_checkpoint
+from export.parity import check_parity
+from train.checkpoint import save_checkpoint
+from train.fast import FastConfig, FastField
+from train.render import render_view
+from train.scene_model import warped_box
+from viewer.headless import HeadlessRenderer
+from viewer.pipeline import RenderSettings
+
+H, W, SAMPLES = 18, 24, 32
+RENDER_ATOL = 1e-4  # per pixel, rgb / depth / opacity, rtol 0 (as tests/viewer/test_headless)
+
+
+def forward_cameras(n: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """(poses [n, 4, 4] in the normalised forward frame, K): cameras side by side looking +z."""
+    K = np.array([[20.0, 0, W / 2 - 0.5], [0, 20.0, H / 2 - 0.5], [0, 0, 1]])
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = np.linspace(-0.2, 0.2, n)
+    poses[:, 1, 3] = np.linspace(0.05, -0.05, n)
+    world_from_data, _ = forward_normalisation(poses, [1.4] * n)
+    return poses, K
+
+
+@pytest.fixture(scope="module")
+def forward_model(tmp_path_factory) -> dict:
+    """A random fast field over the NDC box of forward_cameras, its occupancy grid carved to
+    a slab (so skipping has work to do), saved and exported."""
+    folder = tmp_path_factory.mktemp("forward")
+    poses, K = forward_cameras()
+    scene_model = forward_scene_model(K, H, W)
+    center, half = warped_box(scene_model, poses, np.stack([K] * len(poses)), H, W, 0.0, 1.0)
+    torch.manual_seed(0)
+    field = FastField(FastConfig(center=center, radius=half, resolutions=(4, (8, 6, 5)),
+                                 occupancy_resolution=16))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.normal_(0.0, 1.5)
+        field.occupancy[:, :, :5] = False  # nothing in the nearest third of NDC z
+    render_config = {"near": 0.0, "far": 1.0, "n_samples": SAMPLES, "height": H, "width": W,
+                     "intrinsics": K.tolist(), "poses": poses.tolist(),
+                     "scene_center": [0.0, 0.0, 2.0], "scene_radius": 2.0,
+                     "background": [0.0, 0.0, 0.0], "scene_model": scene_model.to_dict()}
+    save_checkpoint(folder / "forward.pt", kind="fast", model=field,
+                    render_config=render_config, iteration=0)
+    export_checkpoint(folder / "forward.pt", folder / "forward.onnx")
+    return {"onnx": folder / "forward.onnx", "field": field, "scene_model": scene_model,
+            "poses": poses, "K": K}
+
+
+def test_metadata_records_the_scene_model(forward_model):
+    model = open_model(forward_model["onnx"])
+    assert model.metadata["scene_model"] == forward_model["scene_model"].to_dict()
+
+
+def test_onnx_parity_on_warped_rays(forward_model):
+    rows = check_parity(forward_model["field"], open_model(forward_model["onnx"]))
+    assert rows and all(row.ok for row in rows), rows
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("view", [0, "between"])
+def test_headless_frame_matches_the_torch_reference(forward_model, gl_ctx, view):
+    """The viewer's numpy warp, skipping and GLSL compositing vs render_view with the torch
+    warp: a training camera and one between two of them, slightly turned."""
+    poses = forward_model["poses"]
+    pose = poses[0].copy()
+    if view == "between":
+        pose = poses[1].copy()
+        pose[:3, 3] = 0.5 * (poses[1, :3, 3] + poses[2, :3, 3])
+        angle = np.radians(4.0)
+        pose[:3, :3] = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0],
+                                 [-np.sin(angle), 0, np.cos(angle)]])
+    K = forward_model["K"]
+    reference = render_view(forward_model["field"], pose, K, H, W, 0.0, 1.0, SAMPLES,
+                            scene_model=forward_model["scene_model"])
+    assert float(reference.opacity.max()) > 0.3  # the field is visible, not empty
+    renderer = HeadlessRenderer(open_model(forward_model["onnx"]), RenderSettings(), ctx=gl_ctx)
+    try:
+        frame = renderer.render(pose, H, W, K)
+    finally:
+        renderer.close()
+    np.testing.assert_allclose(frame.rgb, reference.rgb.numpy(), rtol=0, atol=RENDER_ATOL)
+    np.testing.assert_allclose(frame.opacity, reference.opacity.numpy(), rtol=0,
+                               atol=RENDER_ATOL)
+    np.testing.assert_allclose(frame.depth, reference.depth.numpy(), rtol=0, atol=RENDER_ATOL)

@@ -1,0 +1,196 @@
+"""LLFF folders (`poses_bounds.npy` + `images/`, `images_N/`) -> a forward-facing `Scene`.
+
+Torch-free (numpy, Pillow). The format (LLFF's README, "Using your own poses without running
+COLMAP"; nerf-pytorch's `load_llff.py`): `poses_bounds.npy` is [N, 17] float, one row per
+image in the sorted order of the image files; each row is a 3×5 matrix, row-major, and two
+depth bounds:
+
+    columns 0..2  camera-to-world rotation, its columns the camera's axes [down, right,
+                  backwards] in the world frame
+    column 3      the camera centre
+    column 4      [H, W, focal] in pixels at the full image size (images/)
+    then          near, far: the closest and farthest scene depths this view sees
+
+`images_N/` hold the same images downscaled N times (`--downscale N`); without that folder the
+full-size `images/` are resized here (Pillow's box filter), K scaled with them (principal point
+at the image's centre, square pixels). OpenCV camera axes [right, down, forward] are columns
+[1, 0, −2] of LLFF's.
+
+The scene model is `forward` (export/format/scene_model.py): the cameras are normalised
+(`forward_normalisation`, recorded in data_from_world), the rays warped to NDC of the first
+training view's camera, samples t ∈ [0, 1] linear in disparity.
+
+Split (the field's protocol, `llff_split`): every 8th view (0, 8, 16, …) is `test`, the
+rest `train`; `all` is every view.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from export.format.conventions import from_file_intrinsics, pose_from_data_frame
+from export.format.errors import UserError
+from export.format.scene_model import forward_normalisation, forward_scene_model
+from train.images import read_image
+from train.scene import Scene
+
+POSES_FILE = "poses_bounds.npy"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+TEST_EVERY = 8
+"""LLFF's protocol: views 0, 8, 16, … are the test split."""
+SPLITS = ("train", "test", "all")
+LLFF_TO_CV = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+"""Right-multiply LLFF's rotation [down, right, backwards] to get OpenCV's [right, down,
+forward] columns."""
+
+
+def is_llff_folder(path: str | os.PathLike) -> bool:
+    path = Path(path)
+    return path.is_dir() and (path / POSES_FILE).is_file()
+
+
+def llff_split(n_views: int, split: str, source="data") -> np.ndarray:
+    """Indices of `split` ("train", "test" or "all") among n_views views: every TEST_EVERY-th
+    view from view 0 is test, the others train."""
+    if split not in SPLITS:
+        raise UserError(f"--split {split}: {source} has the splits {', '.join(SPLITS)}")
+    every = np.arange(n_views)
+    if split == "all":
+        return every
+    test = every % TEST_EVERY == 0
+    return every[test] if split == "test" else every[~test]
+
+
+def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(poses [N, 4, 4] OpenCV c2w in the file's frame, hwf [N, 3] (H, W, focal at full size),
+    bounds [N, 2]) of a poses_bounds.npy; UserError naming the file for a wrong shape or
+    values."""
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as error:
+        raise UserError(f"{path}: not a readable .npy file ({error})") from None
+    if data.ndim != 2 or data.shape[1] != 17 or data.shape[0] < 1:
+        raise UserError(f"{path}: expected [N, 17] (a 3×5 pose and 2 bounds per view), got "
+                        f"shape {list(data.shape)}")
+    data = data.astype(np.float64)
+    if not np.isfinite(data).all():
+        raise UserError(f"{path}: holds NaN or infinite values")
+    matrices = data[:, :15].reshape(-1, 3, 5)
+    poses = np.tile(np.eye(4), (len(data), 1, 1))
+    poses[:, :3, :3] = matrices[:, :, :3] @ LLFF_TO_CV
+    poses[:, :3, 3] = matrices[:, :, 3]
+    hwf, bounds = matrices[:, :, 4], data[:, 15:]
+    if (hwf <= 0).any():
+        raise UserError(f"{path}: the 5th column [H, W, focal] must be positive")
+    if not ((bounds[:, 0] > 0) & (bounds[:, 1] > bounds[:, 0])).all():
+        bad = int(np.flatnonzero(~((bounds[:, 0] > 0) & (bounds[:, 1] > bounds[:, 0])))[0])
+        raise UserError(f"{path}: view {bad} has bounds {bounds[bad].tolist()} (need "
+                        f"0 < near < far)")
+    return poses, hwf, bounds
+
+
+def load_llff(path: str | os.PathLike, split: str | None = None, downscale: int | None = None,
+              background=(0.0, 0.0, 0.0)) -> Scene:
+    """The views of `split` (None: train) of an LLFF folder at `downscale` (images_N/, or
+    images/ resized N times; None: images/). Module docstring: the format and the frame."""
+    path = Path(path)
+    split = split or "train"
+    poses_file = path / POSES_FILE
+    poses, hwf, bounds = read_poses_bounds(poses_file)
+    files, resize = _image_files(path, downscale)
+    if len(files) != len(poses):
+        raise UserError(f"{poses_file}: {len(poses)} rows, but {files[0].parent} holds "
+                        f"{len(files)} images (one row per image, in sorted order)")
+    chosen = llff_split(len(poses), split, path)
+    images, size = [], None
+    for index in chosen:
+        pixels = read_image(files[index])[..., :3]
+        if resize:
+            pixels = _box_resize(pixels, downscale)
+        if size is None:
+            size = pixels.shape[:2]
+        elif pixels.shape[:2] != size:
+            raise UserError(f"{files[index]}: {pixels.shape[1]}x{pixels.shape[0]} pixels, but "
+                            f"{files[chosen[0]]} has {size[1]}x{size[0]} (one size for all)")
+        images.append(pixels)
+    H, W = size
+    full_H, full_W, focal = hwf[0]
+    if abs(full_W / full_H - W / H) > 0.01 * W / H:
+        raise UserError(f"{files[chosen[0]]}: {W}x{H} pixels does not have the aspect ratio "
+                        f"of {poses_file}'s {full_W:g}x{full_H:g}")
+    f = focal * W / full_W
+    K = from_file_intrinsics([[f, 0.0, 0.5 * W], [0.0, f, 0.5 * H], [0.0, 0.0, 1.0]])
+    return forward_scene(np.stack(images), poses, K, bounds, chosen,
+                         [files[i].stem for i in chosen], str(path), background)
+
+
+def forward_scene(images: np.ndarray, poses: np.ndarray, K: np.ndarray, bounds: np.ndarray,
+                  chosen: np.ndarray, names: list[str], name: str, background=(0.0, 0.0, 0.0)
+                  ) -> Scene:
+    """The forward-facing Scene of a capture (LLFF here, COLMAP folders too): the cameras
+    normalised (`forward_normalisation`, recorded as data_from_world), the NDC scene model of
+    K, samples t ∈ [0, 1].
+
+    images: [len(chosen), H, W, 3] the chosen views'; poses: [N, 4, 4] camera-to-world of
+    EVERY view of the capture (OpenCV axes, the data file's frame), bounds [N, 2] their
+    (near, far) content depths: the frame depends on all of them, not on the split; chosen:
+    the indices of the views returned; names: theirs.
+    """
+    H, W = images.shape[1:3]
+    world_from_data, scale = forward_normalisation(poses, bounds[:, 0])
+    data_from_world = np.linalg.inv(world_from_data)
+    world_poses = pose_from_data_frame(poses, data_from_world)
+    near, far = scale * bounds[:, 0].min(), scale * bounds[:, 1].max()
+    # LLFF's focus depth (its spiral path looks there): the mean of the bounds in disparity
+    focus = 1.0 / ((1.0 - 0.75) / near + 0.75 / far)
+    return Scene(images=np.asarray(images, np.float32),
+                 poses=world_poses[chosen].astype(np.float32),
+                 intrinsics=np.asarray(K, np.float32), near=0.0, far=1.0, name=name,
+                 background=tuple(background), names=list(names),
+                 bounds=(np.array([0.0, 0.0, focus], np.float32), float(focus)),
+                 data_from_world=data_from_world, scene_model=forward_scene_model(K, H, W),
+                 depth_bounds=(scale * np.asarray(bounds)[chosen]).astype(np.float32),
+                 progress_views=1)
+
+
+def _image_files(path: Path, downscale: int | None) -> tuple[list[Path], bool]:
+    """(sorted image files, whether they must be resized by `downscale`)."""
+    def images_in(folder: Path) -> list[Path]:
+        return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+    full = path / "images"
+    if downscale in (None, 1):
+        if full.is_dir():
+            return _nonempty(images_in(full), full), False
+        found = sorted(int(m.group(1)) for p in path.glob("images_*")
+                       if (m := re.fullmatch(r"images_(\d+)", p.name)) and p.is_dir())
+        hint = (f"; pass --downscale {' or '.join(str(n) for n in found)} for "
+                + ", ".join(f"images_{n}/" for n in found)) if found else ""
+        raise UserError(f"{path}: no images/ folder{hint}")
+    folder = path / f"images_{downscale}"
+    if folder.is_dir():
+        return _nonempty(images_in(folder), folder), False
+    if full.is_dir():
+        return _nonempty(images_in(full), full), True
+    raise UserError(f"--downscale {downscale}: {path} has neither images_{downscale}/ nor "
+                    f"images/ to resize")
+
+
+def _nonempty(files: list[Path], folder: Path) -> list[Path]:
+    if not files:
+        raise UserError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    return files
+
+
+def _box_resize(pixels: np.ndarray, factor: int) -> np.ndarray:
+    """[H, W, 3] float -> [H // factor, W // factor, 3] with Pillow's box filter."""
+    H, W = pixels.shape[:2]
+    size = (max(1, W // factor), max(1, H // factor))
+    channels = [np.asarray(Image.fromarray(np.ascontiguousarray(pixels[..., c]), mode="F")
+                           .resize(size, Image.BOX)) for c in range(pixels.shape[-1])]
+    return np.clip(np.stack(channels, axis=-1), 0.0, 1.0).astype(np.float32)
