@@ -27,10 +27,12 @@ from export.format.cli import (OneLineArgumentParser, int_list, non_negative_flo
 from export.format.errors import (UserError, check_folder_writable, check_memory,
                                  check_writable, cli_entry, ensure_dir)
 from export.format.scene_model import SceneModel
+from train.colmap import is_colmap_folder
 from train.data import load_scene, save_course_npz
 from train.images import load_image
 from train.io import write_json
 from train.llff import is_llff_folder
+from train.masks import apply_masks
 from train.procedural import make_procedural_scene
 
 TRAIN_EXTRA = ("torch", "matplotlib", "skimage")
@@ -243,13 +245,16 @@ def _add_scene_data_arguments(p) -> None:
                    help="composite RGBA inputs over this colour; random: over a fresh colour "
                         "per training ray (RGBA data), evaluated and viewed over white")
     p.add_argument("--split", help="views of a nerf_synthetic folder or transforms.json: train, "
-                   "val, test, all or a join such as train+val; of an LLFF folder: train, test "
-                   "(every 8th view) or all (default: train where the data has one, else all)")
+                   "val, test, all or a join such as train+val; of an LLFF or COLMAP folder: "
+                   "train, test (every 8th view) or all (default: train where the data has one, else all)")
     p.add_argument("--scale", type=positive_float,
                    help="scale camera translations (default: 1/3 for nerf_synthetic, else 1)")
     p.add_argument("--downscale", type=positive_int, metavar="N",
-                   help="LLFF folder: its images_N/ (or images/ resized N times; default: "
-                        "images/)")
+                   help="LLFF or COLMAP folder: its images_N/ (or images/ resized N times; "
+                        "default: images/)")
+    p.add_argument("--masks", type=Path, metavar="DIR",
+                   help="one mask image per view (<name>.png or mask_<name>.png, white = "
+                        "object): the views' alpha, for the visual hull and --background")
 
 
 def _add_scene_run_arguments(p) -> None:
@@ -382,10 +387,11 @@ def _training_scene(args):
     random_background = args.background == "random"
     args.random_background = True if random_background else None  # a preset field
     try:
-        return load_scene(args.data, size=args.size, scale=args.scale, split=args.split,
-                          downscale=args.downscale,
-                          background=RANDOM_BACKGROUND_SHOWN if random_background
-                          else args.background)
+        scene = load_scene(args.data, size=args.size, scale=args.scale, split=args.split,
+                           downscale=args.downscale,
+                           background=RANDOM_BACKGROUND_SHOWN if random_background
+                           else args.background)
+        return scene if args.masks is None else apply_masks(scene, args.masks)
     except MemoryError:  # the view count and aspect are known only while loading
         raise UserError(f"{args.data}: not enough memory to load its views"
                         + (f" at --size {args.size}" if args.size else "")) from None
@@ -521,7 +527,7 @@ def _add_eval_parser(sub) -> None:
     p.add_argument("--size", type=positive_int,
                    help="render and score at this width (default: the views' own)")
     p.add_argument("--downscale", type=positive_int, metavar="N",
-                   help="LLFF folder: score its images_N/ views (default: images/)")
+                   help="LLFF or COLMAP folder: score its images_N/ views (default: images/)")
     p.add_argument("--background", choices=("black", "white"),
                    help="composite renders and images over this colour (default: the model's)")
     p.add_argument("--scale", type=positive_float,
@@ -548,7 +554,8 @@ def _run_eval(args) -> int:
     from train.transforms import ALL, default_split, is_transforms_source
 
     data = Path(args.data)
-    split = args.split or ("test" if is_llff_folder(data) else default_split(data, "test")
+    split = args.split or ("test" if is_llff_folder(data) or is_colmap_folder(data)
+                           else default_split(data, "test")
                            if data.exists() and is_transforms_source(data) else ALL)
     out = args.out or args.model.parent / f"eval_{split}"
     check_folder_writable(out)  # before rendering every view, not after
@@ -564,6 +571,7 @@ def _run_eval(args) -> int:
         scene = load_scene(args.data, size=args.size, background=background, split=split,
                            downscale=args.downscale,
                            scale=args.scale or (None if is_llff_folder(data)
+                                                or is_colmap_folder(data)
                                                 else trained_scale(metadata)))
         result = evaluate_views(render, views_from_scene(scene), progress=not args.quiet)
     finally:

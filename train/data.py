@@ -40,6 +40,7 @@ from export.format.errors import UserError, check_memory
 from export.format.posefile import (check_images, check_poses, composite, read_npz, read_posed_npz,
                                     write_posed_npz)
 from train.images import read_image
+from train.colmap import is_colmap_folder, load_colmap
 from train.llff import is_llff_folder, load_llff
 from train.procedural import PROCEDURAL_NAME, make_procedural_scene
 from train.scene import DEFAULT_HOLDOUT_COUNT, Scene
@@ -68,7 +69,7 @@ def load_scene(
     downscale: int | None = None,
 ) -> Scene:
     """Load a scene from a course/tiny_nerf `.npz`, a nerf_synthetic folder, a nerfstudio or
-    instant-ngp transforms.json (or its folder), an LLFF folder, or "procedural".
+    instant-ngp transforms.json (or its folder), an LLFF or COLMAP folder, or "procedural".
 
     size: output image width W (height keeps the aspect ratio); images are box-filtered
         (integer factors average blocks exactly) and K is scaled with them. None keeps the size
@@ -79,10 +80,11 @@ def load_scene(
         1/3 for nerf_synthetic folders (so near 0.667 / far 2 apply), 1 for everything else.
     split: which views of a nerf_synthetic folder or transforms.json ("train", "val", "test",
         "all", "train+val", ...; None: "train" where the data has one, else all of them;
-        `load_transforms`; an LLFF folder: "train", "test" (every 8th view) or "all"). The
+        `load_transforms`; LLFF and COLMAP folders: "train", "test" (every 8th view) or
+        "all"). The
         other sources have one set of views: None or "all".
-    downscale: an LLFF folder's images_N (`train.llff`); refused for the other sources,
-        which take `size`.
+    downscale: an LLFF or COLMAP folder's images_N (`train.llff`, `train.colmap`); refused
+        for the other sources, which take `size`.
     """
     background_rgb = _parse_background(background)
     if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer))
@@ -92,17 +94,21 @@ def load_scene(
         raise UserError(f"--scale must be a positive finite number, got {scale!r}")
 
     path = Path(path_or_name)
-    if is_llff_folder(path):
+    # poses_bounds.npy first: LLFF's own script leaves its COLMAP model beside it
+    capture = ("LLFF", load_llff) if is_llff_folder(path) else \
+        ("COLMAP", load_colmap) if is_colmap_folder(path) else None
+    if capture is not None:
+        kind, loader = capture
         if size is not None:
-            raise UserError(f"--size: {path} is an LLFF folder; pick its images_N with "
+            raise UserError(f"--size: {path} is an {kind} folder; pick its images_N with "
                             f"--downscale N")
         if scale is not None:
-            raise UserError(f"--scale: {path} is an LLFF folder, whose scale the forward "
-                            f"scene model sets (train/llff.py)")
-        return load_llff(path, split=split, downscale=downscale, background=background_rgb)
+            raise UserError(f"--scale: {path} is an {kind} folder, whose scale its scene "
+                            f"model sets (train/llff.py, train/colmap.py)")
+        return loader(path, split=split, downscale=downscale, background=background_rgb)
     if downscale is not None:
-        raise UserError(f"--downscale {downscale}: {path} is not an LLFF folder "
-                        f"(poses_bounds.npy); use --size for the width of its views")
+        raise UserError(f"--downscale {downscale}: {path} is not an LLFF or COLMAP folder "
+                        f"(poses_bounds.npy, sparse/0/); use --size for the width of its views")
     if path.exists() and is_transforms_source(path):
         return load_transforms(path, split=split, size=size, background=background_rgb,
                                scale=scale)

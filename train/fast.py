@@ -76,7 +76,7 @@ class FastConfig:
         return self.radius if isinstance(self.radius, tuple) else (self.radius,) * 3
 
 
-PIXELS_PER_CELL = 2.0
+PIXELS_PER_CELL = 3.0
 """A warped scene's finest grid level: one cell per this many pixels of the training views
 across x and y (`box_resolutions`)."""
 CELLS_PER_SAMPLE = 2.0

@@ -125,6 +125,13 @@ def check_split(scene: Scene, preset: ScenePreset, holdout) -> tuple[np.ndarray,
     return train_idx, test_idx
 
 
+EVALUATION_PRUNE = 1e-4
+"""Training's evaluations skip the fast field's samples hidden behind transmittance below this
+(`render_rays`' density probe): each changes its pixel by less, and a held-out render of a
+large view costs a fraction. `nerf-train eval` and the viewer render exactly."""
+ESTIMATE_MARGIN = 1.25
+"""A time budget stops training when the clock plus this many times the last evaluation's
+expected cost reaches it."""
 ESTIMATE_AGE = 200
 """Iterations after which the cost of the last evaluation is measured again (by a progress
 evaluation) before a time budget stops on it: the occupancy grid, and so the cost of a render,
@@ -165,7 +172,7 @@ def evaluate(model, scene: Scene, test_idx, near, far, n_samples, chunk, device,
     for i in test_idx:
         K, H, W, offset = strided_camera(scene.camera(i), scene.H, scene.W, stride)
         render = render_view(model, scene.poses[i], K, H, W, near, far, n_samples, chunk,
-                             device, scene.scene_model)
+                             device, scene.scene_model, prune_below=EVALUATION_PRUNE)
         target = torch.as_tensor(scene.images[i][offset::stride, offset::stride],
                                  device=device)
         shown = render.rgb + (1.0 - render.opacity[..., None]) * background
@@ -244,7 +251,7 @@ class _Run:
         evaluation's, scaled to every pixel. A time budget stops training this much early, so
         the run, its last evaluation included, ends within the budget."""
         seconds, share = self.last_evaluation
-        return seconds / share if share > 0 else 0.0
+        return ESTIMATE_MARGIN * seconds / share if share > 0 else 0.0
 
     def may_evaluate(self, elapsed: float) -> bool:
         """Whether a periodic evaluation keeps evaluating within the preset's eval_share of

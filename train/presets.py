@@ -142,7 +142,7 @@ SCENE_MODEL_CHANGES: dict[tuple[str, str], dict] = {
     # a fixed time (each step is cheaper, and a sample step already spans a fine depth at the
     # near end), and the distortion loss turns the fog such scenes start as into surfaces,
     # which early termination then skips behind (BENCHMARKS.md, "Session 12").
-    ("fast", "forward"): {"n_samples": 64, "distortion_weight": 0.01},
+    ("fast", "forward"): {"n_samples": 64, "distortion_weight": 0.01, "occupancy_warmup": 64},
 }
 """Preset fields that a scene model changes, per (preset, scene model kind), unless the
 command line sets them (`for_scene_model`)."""

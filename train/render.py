@@ -26,7 +26,8 @@ from train.scene_model import warp_rays
 
 @torch.no_grad()
 def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15,
-                device="cpu", scene_model: SceneModel | None = None) -> RenderResult:
+                device="cpu", scene_model: SceneModel | None = None,
+                prune_below: float | None = None) -> RenderResult:
     """Render one view in fp32 without grad: the torch reference for every other renderer.
 
     pose: [4, 4] camera-to-world (OpenCV axes); intrinsics: [3, 3] K, pixel centres at
@@ -34,7 +35,8 @@ def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15
     `one_forward_pass`; the fast field through `render_rays` (occupancy skipping, exact:
     skipped samples are the ones its occupancy grid rules out). chunk: samples per call.
     scene_model: how rays are warped before sampling (`train.scene_model`; None: not at all);
-    near and far are then the warped space's.
+    near and far are then the warped space's. prune_below: the fast field skips samples whose
+    transmittance is below this (`render_rays`; training's evaluations), None: exact.
     """
     model.eval()
     K = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32, device=device)
@@ -46,7 +48,8 @@ def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15
     origins, directions, seen = warp_rays(scene_model, origins.reshape(-1, 3),
                                           directions.reshape(-1, 3))
     rays_per_chunk = max(1, chunk // n_samples)
-    parts = [render_rays(model, o, d, near, far, n_samples, view_directions=v)
+    parts = [render_rays(model, o, d, near, far, n_samples, view_directions=v,
+                         prune_below=prune_below)
              for o, d, v in zip(origins.split(rays_per_chunk), directions.split(rays_per_chunk),
                                 seen.split(rays_per_chunk))]
     return RenderResult(**{

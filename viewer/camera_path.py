@@ -161,9 +161,41 @@ def _training_orbit(metadata: dict):
     return camera, radii, elevations
 
 
+FORWARD_SPIRAL_PERCENTILE = 90
+"""A forward scene's spiral reaches this percentile of the training cameras' offsets from
+their mean, per axis (LLFF's `render_path_spiral`)."""
+
+
+def forward_spiral(metadata: dict, n_frames: int, turns: float = SPIRAL_TURNS) -> np.ndarray:
+    """[n_frames, 4, 4] poses of LLFF's spiral for a forward-facing model: in its normalised
+    frame (export.format.scene_model.forward_normalisation: the mean camera at the origin
+    looking down +z, −y up) the centres run on an ellipse through the training cameras'
+    spread in x and y (FORWARD_SPIRAL_PERCENTILE), swinging in z half as often, every camera
+    looking at the focus point `scene_center` (LLFF's focus depth) with the cameras' up."""
+    poses = np.asarray(metadata["poses"], np.float64)
+    target = np.asarray(metadata["scene_center"], np.float64)
+    reach = np.percentile(np.abs(poses[:, :3, 3]), FORWARD_SPIRAL_PERCENTILE, axis=0)
+    down = poses[:, :3, 1].mean(axis=0)
+    out = np.tile(np.eye(4), (n_frames, 1, 1))
+    for k, theta in enumerate(2 * np.pi * turns * np.arange(n_frames) / n_frames):
+        centre = reach * np.array([np.cos(theta), -np.sin(theta), -np.sin(0.5 * theta)])
+        forward = target - centre
+        forward /= np.linalg.norm(forward)
+        right = np.cross(down, forward)
+        right /= np.linalg.norm(right)
+        out[k, :3, :3] = np.stack((right, np.cross(forward, right), forward), axis=1)
+        out[k, :3, 3] = centre
+    return out
+
+
+def is_forward(metadata: dict) -> bool:
+    return (metadata.get("scene_model") or {}).get("kind") == "forward"
+
+
 def generated_path(metadata: dict, kind: str, fps: float | None = None,
                    seconds: float | None = None, views: list[int] | None = None) -> CameraPath:
-    """A path from the model's training cameras (model frame, the training camera K):
+    """A path from the model's training cameras (model frame, the training camera K); for a
+    forward-facing model, orbit and spiral are `forward_spiral` (one turn, two turns):
       orbit        one turn at their mean distance and mean elevation about the scene's up
                    axis, starting at the first camera's azimuth
       spiral       SPIRAL_TURNS turns; elevation swings once between their lowest and highest
@@ -187,6 +219,8 @@ def generated_path(metadata: dict, kind: str, fps: float | None = None,
         if len(views) < 2:
             raise UserError("--path interpolate needs at least 2 training views")
         poses, _ = interpolate_cameras(train[views], np.zeros(len(views)), n)
+    elif kind in ("orbit", "spiral") and is_forward(metadata):
+        poses = forward_spiral(metadata, n, 1 if kind == "orbit" else SPIRAL_TURNS)
     elif kind in ("orbit", "spiral"):
         camera, radii, elevations = _training_orbit(metadata)
         start, s = camera.azimuth, np.arange(n) / n

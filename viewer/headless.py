@@ -21,6 +21,7 @@ from export.format.errors import (UserError, atomic_folder, atomic_path, check_f
                                   check_writable)
 from export.format.posefile import read_poses_file, render_camera, write_posed_npz
 from export.format.runtime import DEFAULT_CHUNK
+from viewer.camera_path import forward_spiral, is_forward
 from viewer.compositor import Compositor
 from viewer.display import MODES
 from viewer.gl import create_context
@@ -257,23 +258,32 @@ def render_turntable(model, frames: int, out: Path, width=None, height=None, azi
                      settings: RenderSettings = RenderSettings(), progress: bool = True) -> Path:
     """`frames` views on a full circle about the scene's up axis around scene_center, at the
     first training pose's elevation and distance (or the given ones), starting at its azimuth
-    (or `azimuth`), written as a GIF or MP4. Returns the file written."""
+    (or `azimuth`), written as a GIF or MP4; for a forward-facing model, one turn of LLFF's
+    spiral through its cameras (viewer.camera_path.forward_spiral). Returns the file written."""
     from export.format.progress import progress_bar  # as in render_poses
 
     if frames < 1:
         raise UserError(f"--turntable needs at least 1 frame, got {frames}")
-    camera = orbit_camera(model.metadata)
-    start_pose = camera_pose(model.metadata, azimuth, elevation, radius)
-    camera = type(camera).from_pose(start_pose, camera.target, camera.up)
-    start = camera.azimuth
+    if is_forward(model.metadata):  # a forward-facing capture: LLFF's spiral instead
+        if any(v is not None for v in (azimuth, elevation, radius)):
+            raise UserError("--azimuth, --elevation and --radius orbit an object; a forward-"
+                            "facing model's --turntable is the spiral through its cameras")
+        poses = forward_spiral(model.metadata, frames, turns=1)
+    else:
+        camera = orbit_camera(model.metadata)
+        start_pose = camera_pose(model.metadata, azimuth, elevation, radius)
+        camera = type(camera).from_pose(start_pose, camera.target, camera.up)
+        start, poses = camera.azimuth, []
+        for k in range(frames):
+            camera.azimuth = start + 360.0 * k / frames
+            poses.append(camera.pose())
     height, width = _size(model.metadata, width, height)
     check_video_output(out)
     _check_memory(model, settings, height, width, 3 * frames)  # every frame's uint8 picture
     pictures = []
     with HeadlessRenderer(model, settings) as renderer:
         for k in progress_bar(range(frames), desc="turntable", unit="frame", disable=not progress):
-            camera.azimuth = start + 360.0 * k / frames
-            frame = renderer.render(camera.pose(), height, width)
+            frame = renderer.render(poses[k], height, width)
             pictures.append(to_uint8(frame_picture(frame, view, renderer.pipeline.near,
                                                    renderer.pipeline.far,
                                                    renderer.pipeline.background)))

@@ -36,8 +36,11 @@ def is_terminal(stream) -> bool:
 
 def progress_bar(iterable=None, **kwargs) -> tqdm:
     """tqdm(iterable, **kwargs), or where its stream (default stderr) is not a terminal, the
-    same bar printed as a line at most every LOG_INTERVAL seconds (and when it closes)."""
+    same bar printed as a line at most every LOG_INTERVAL seconds (and when it closes).
+    disable=None keeps tqdm's meaning: no bar at all where the stream is not a terminal."""
     stream = kwargs.pop("file", None) or sys.stderr
+    if kwargs.get("disable") is None and "disable" in kwargs and not is_terminal(stream):
+        kwargs["disable"] = True
     if kwargs.get("disable") or is_terminal(stream):
         return tqdm(iterable, file=stream, **kwargs)
     kwargs.update(file=_Lines(stream), mininterval=LOG_INTERVAL, maxinterval=LOG_INTERVAL,

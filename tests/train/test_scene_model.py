@@ -11,7 +11,8 @@ import torch
 from export.format.errors import UserError
 from export.format.scene_model import (FORWARD, OBJECT, SceneModel, forward_normalisation,
                                        forward_scene_model)
-from train.fast import FastConfig, FastField, box_resolutions, distortion_loss, render_rays
+from train.fast import (CELLS_PER_SAMPLE, PIXELS_PER_CELL, FastConfig, FastField, box_resolutions,
+                        distortion_loss, render_rays)
 from train.rays import get_rays
 from train.scene_model import warp_rays, warped_box
 
@@ -138,11 +139,13 @@ def test_render_rays_reports_distortion_only_when_asked():
 def test_per_axis_grids_have_their_shapes_and_box_resolutions_follow_pixels():
     field = FastField(FastConfig(resolutions=(4, (6, 5, 3))))
     assert [tuple(g.shape[2:]) for g in field.grids] == [(4, 4, 4), (3, 5, 6)]  # (z, y, x)
-    assert float(field.total_variation(64)) >= 0
+    assert float(field.total_variation(64).detach()) >= 0
     levels = box_resolutions((1.5, 1.25, 1.0), 80, 100, 32, levels=3)
     assert levels[0] == (16, 16, 16)
-    assert levels[-1] == (75, 50, 64)  # 100·1.5/2, 80·1.25/2, 32·1·2
-    assert levels[1] == tuple(round(16 * (f / 16) ** 0.5) for f in (75, 50, 64))
+    finest = (round(100 * 1.5 / PIXELS_PER_CELL), round(80 * 1.25 / PIXELS_PER_CELL),
+              round(32 * 1.0 * CELLS_PER_SAMPLE))
+    assert levels[-1] == finest
+    assert levels[1] == tuple(round(16 * (f / 16) ** 0.5) for f in finest)
 
 
 def test_warped_box_holds_every_sample_of_the_views():

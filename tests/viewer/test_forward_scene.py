@@ -13,7 +13,7 @@ import torch
 from export.format.runtime import open_model
 from export.format.scene_model import forward_normalisation, forward_scene_model
 from export.onnx_export import export_checkpoint
-from export.parity import check_parity
+from export.parity import check_parity, parity_inputs
 from train.checkpoint import save_checkpoint
 from train.fast import FastConfig, FastField
 from train.render import render_view
@@ -67,8 +67,18 @@ def test_metadata_records_the_scene_model(forward_model):
 
 
 def test_onnx_parity_on_warped_rays(forward_model):
-    rows = check_parity(forward_model["field"], open_model(forward_model["onnx"]))
+    """`nerf-export --check` compares torch and onnxruntime where the network is asked: on
+    the training camera's rays in NDC (inside the field's box), seen with world directions."""
+    model = open_model(forward_model["onnx"])
+    rows = check_parity(forward_model["field"], model)
     assert rows and all(row.ok for row in rows), rows
+    inputs = parity_inputs(model.metadata)
+    rays = next(v for k, v in inputs.items() if k.startswith("pose 0 rays"))
+    field = forward_model["field"]
+    x = field.normalise(torch.tensor(rays["points"], dtype=torch.float32))
+    assert float(x.abs().max()) <= 1.0 + 1e-5  # in the field's box
+    np.testing.assert_allclose(rays["points"][::SAMPLES, 2], -1.0, atol=1e-6)  # NDC near plane
+    assert float(rays["directions"][:, 2].min()) > 0  # the camera's own (world) directions
 
 
 @pytest.mark.gl
