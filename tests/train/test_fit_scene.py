@@ -116,3 +116,53 @@ def test_periodic_evaluations_stay_within_their_share_of_the_run(scene32, monkey
     every = train_scene(scene32, small_preset(iterations=20, eval_every=1, n_samples=8,
                                               rays_per_batch=64), progress=False)
     assert [it for it, _ in every.curve] == list(range(21))
+
+
+def test_a_time_budget_holds_the_last_evaluation(scene32, monkeypatch):
+    """Fake clock: a step takes 1 s, an evaluation 30 s (× the share of the pixels it
+    renders). With --time-budget 100 the run, its last evaluation included, ends within 5 %
+    of the budget, not at budget + the last evaluation."""
+    from train import fit_scene
+
+    clock = {"now": 0.0}
+    monkeypatch.setattr(fit_scene.time, "perf_counter", lambda: clock["now"])
+    evaluate, choose_step = fit_scene.evaluate, fit_scene.choose_step
+
+    def timed_evaluate(model, scene, test_idx, near, far, n_samples, chunk, device, stride=1):
+        clock["now"] += 30.0 / stride ** 2
+        return evaluate(model, scene, test_idx, near, far, n_samples, chunk, device, stride)
+
+    def timed_step(preset):
+        step = choose_step(preset)
+
+        def one_second(state, iteration):
+            clock["now"] += 1.0
+            return step(state, iteration)
+        return one_second
+
+    monkeypatch.setattr(fit_scene, "evaluate", timed_evaluate)
+    monkeypatch.setattr(fit_scene, "choose_step", timed_step)
+    preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8, rays_per_batch=64)
+    result = train_scene(scene32, preset, time_budget=100.0, progress=False)
+    assert 0.8 * 100.0 <= result.seconds <= 1.05 * 100.0, result.time_curve
+
+
+def test_progress_evaluations_score_a_regular_subset_of_the_pixels():
+    """strided_camera's view renders exactly every k-th pixel of the full view's rays."""
+    from train.fit_scene import progress_stride, strided_camera
+    from train.render import render_view
+
+    assert progress_stride(100, 100) == 1 and progress_stride(378, 504) == 4
+    torch.manual_seed(0)
+    field = FastField(get_preset("fast").model)
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.normal_()
+    scene = load_scene("procedural", size=32)
+    K = scene.camera(0)
+    full = render_view(field, scene.poses[0], K, 30, 32, scene.near, scene.far, 16)
+    K3, H3, W3, offset = strided_camera(K, 30, 32, 3)
+    assert (H3, W3, offset) == (10, 11, 1)
+    part = render_view(field, scene.poses[0], K3, H3, W3, scene.near, scene.far, 16)
+    torch.testing.assert_close(part.rgb, full.rgb[1::3, 1::3], rtol=0, atol=1e-5)
+    torch.testing.assert_close(part.depth, full.depth[1::3, 1::3], rtol=0, atol=1e-5)

@@ -1,0 +1,140 @@
+"""Real captures on the field's protocol (issue 26): train the fast preset on an LLFF folder's
+train split (every view but 0, 8, 16, …), score its test views with `nerf-train eval` (PSNR,
+SSIM) at the same size, against training wall time, beside the NeRF paper's numbers for fern.
+
+    python bench/bench_llff.py                                  # fern, images_8, 900 s
+    python bench/bench_llff.py --budgets 300,900 --plot docs/fern_psnr_vs_time.png
+    python bench/bench_llff.py --train-args '--distortion-weight 0' --tag nodist
+
+Runs one after the other (two heavy jobs on 2 cores spoil both). Each run goes to
+bench/out/llff_<scene>_<downscale>_<budget>s[_tag]/ (refused if it exists: --overwrite). The
+run writes checkpoint.pt every --snapshot-every seconds; each is hard-linked as it appears and
+scored on the test views after training (bench_protocol.train_with_snapshots), so scoring
+costs the run nothing. The table's "wall s" is the training command's whole wall time
+(loading, every evaluation and the last one included): what --time-budget promises to hold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import shutil
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+
+from bench.bench_protocol import train_with_snapshots  # noqa: E402
+from bench.common import machine, run_python, show_defaults, table  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "fern"
+OUT = ROOT / "bench" / "out"
+NERF_PAPER = {"fern": (25.17, 0.792)}
+"""PSNR, SSIM of the NeRF paper's per-scene table (Mildenhall et al. 2020, LLFF at 504×378)."""
+
+
+def score(checkpoint: Path, data: Path, downscale: int, out: Path) -> dict:
+    run_python(["-m", "train", "eval", str(checkpoint), str(data), "--split", "test",
+                "--downscale", str(downscale), "--out", str(out), "--quiet"])
+    return json.loads((out / "metrics.json").read_text())
+
+
+def one(data: Path, downscale: int, budget: float, overwrite: bool, snapshot_every: float,
+        train_args: list[str], tag: str) -> tuple[list, list]:
+    """(table row, [(seconds, iteration, test PSNR, test SSIM)] for each snapshot)."""
+    folder = OUT / f"llff_{data.name}_{downscale}_{budget:g}s{'_' + tag if tag else ''}"
+    if overwrite and folder.exists():
+        shutil.rmtree(folder)
+    start = time.perf_counter()
+    train_with_snapshots(
+        ["-m", "train", "scene", str(data), "--preset", "fast", "--downscale", str(downscale),
+         "--time-budget", str(budget), "--out", str(folder),
+         "--checkpoint-every", str(snapshot_every), "--quiet", *train_args],
+        folder / "checkpoint.pt", folder / "snapshots")
+    wall = time.perf_counter() - start
+    metrics = json.loads((folder / "metrics.json").read_text())
+    curve = []
+    for snapshot in sorted((folder / "snapshots").glob("checkpoint_*.pt")):
+        payload = torch.load(snapshot, map_location="cpu", weights_only=False)
+        seconds, iteration = float(payload["metrics"].get("seconds", 0.0)), payload["iteration"]
+        if iteration == 0 or (curve and (iteration == curve[-1][1]
+                                         or seconds - curve[-1][0] < 0.9 * snapshot_every)):
+            continue  # the untrained model, the same weights again, or a save soon after one
+        result = score(snapshot, data, downscale, folder / "eval_snapshots" / snapshot.stem)
+        curve.append((seconds, iteration, result["psnr"], result["ssim"]))
+    result = score(folder / "checkpoint.pt", data, downscale, folder / "eval_test")
+    curve.append((float(metrics["seconds"]), metrics["iterations"], result["psnr"],
+                  result["ssim"]))
+    (folder / "test_curve.json").write_text(json.dumps(curve))
+    row = [data.name, f"images_{downscale}", f"{budget:g} s", " ".join(train_args) or "-",
+           metrics.get("iterations", "?"), round(wall), f"{100 * (wall / budget - 1):+.1f}%",
+           len(result["per_view"]), result["psnr"], result["ssim"]]
+    return row, curve
+
+
+def plot(curves: dict[str, list], scene: str, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    for label, curve in curves.items():
+        seconds = [c[0] for c in curve]
+        a.plot(seconds, [c[2] for c in curve], marker="o", label=label)
+        b.plot(seconds, [c[3] for c in curve], marker="o", label=label)
+    if scene in NERF_PAPER:
+        psnr, ssim = NERF_PAPER[scene]
+        a.axhline(psnr, color="grey", linestyle="--", label=f"NeRF paper ({psnr}, a GPU-day)")
+        b.axhline(ssim, color="grey", linestyle="--", label=f"NeRF paper ({ssim})")
+    a.set(xlabel="training wall time (s, 2 cores)", ylabel="PSNR (dB), LLFF test views",
+          title=f"{scene}: every 8th view held out")
+    b.set(xlabel="training wall time (s, 2 cores)", ylabel="SSIM, LLFF test views")
+    for axis in (a, b):
+        axis.grid(alpha=0.3)
+        axis.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=DATA, help="an LLFF (or COLMAP) folder")
+    p.add_argument("--downscale", type=int, default=8, help="its images_N")
+    p.add_argument("--budgets", default="900",
+                   help="training seconds per run, comma-separated")
+    p.add_argument("--overwrite", action="store_true", help="replace earlier runs' folders")
+    p.add_argument("--snapshot-every", type=float, default=150.0,
+                   help="seconds between the checkpoints scored on the test views")
+    p.add_argument("--plot", type=Path, default=None, help="write PSNR/SSIM vs time here")
+    p.add_argument("--train-args", default="",
+                   help="extra `nerf-train scene` options for every run")
+    p.add_argument("--tag", default="", help="suffix of the run folders (for --train-args runs)")
+    args = show_defaults(p).parse_args()
+    if not args.data.is_dir():
+        print(f"skipping: {args.data} not found")
+        return 0
+    print(f"# {machine()}")
+    rows, curves = [], {}
+    for budget in args.budgets.split(","):
+        row, curve = one(args.data, args.downscale, float(budget), args.overwrite,
+                         args.snapshot_every, shlex.split(args.train_args), args.tag)
+        rows.append(row)
+        curves[f"{args.data.name}, {float(budget):g} s {args.tag}".strip()] = curve
+        print(table(["seconds", "iteration", "test PSNR", "test SSIM"],
+                    [[round(c[0]), c[1], c[2], c[3]] for c in curve]), flush=True)
+    print(table(["scene", "images", "budget", "options", "iterations", "wall s", "vs budget",
+                 "test views", "test PSNR", "test SSIM"], rows))
+    if args.plot is not None:
+        plot(curves, args.data.name, args.plot)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
