@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from bench.bench_protocol import train_with_snapshots  # noqa: E402
-from bench.common import machine, run_python, show_defaults, table  # noqa: E402
+from bench.common import machine, plot_curves, run_python, show_defaults, table  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "fern"
 OUT = ROOT / "bench" / "out"
@@ -77,32 +77,6 @@ def one(data: Path, downscale: int, budget: float, overwrite: bool, snapshot_eve
     return row, curve
 
 
-def plot(curves: dict[str, list], scene: str, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    for label, curve in curves.items():
-        seconds = [c[0] for c in curve]
-        a.plot(seconds, [c[2] for c in curve], marker="o", label=label)
-        b.plot(seconds, [c[3] for c in curve], marker="o", label=label)
-    if scene in NERF_PAPER:
-        psnr, ssim = NERF_PAPER[scene]
-        a.axhline(psnr, color="grey", linestyle="--", label=f"NeRF paper ({psnr}, a GPU-day)")
-        b.axhline(ssim, color="grey", linestyle="--", label=f"NeRF paper ({ssim})")
-    a.set(xlabel="training wall time (s, 2 cores)", ylabel="PSNR (dB), LLFF test views",
-          title=f"{scene}: every 8th view held out")
-    b.set(xlabel="training wall time (s, 2 cores)", ylabel="SSIM, LLFF test views")
-    for axis in (a, b):
-        axis.grid(alpha=0.3)
-        axis.legend()
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    print(f"wrote {path}")
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, default=DATA, help="an LLFF (or COLMAP) folder")
@@ -132,7 +106,10 @@ def main() -> int:
     print(table(["scene", "images", "budget", "options", "iterations", "wall s", "vs budget",
                  "test views", "test PSNR", "test SSIM"], rows))
     if args.plot is not None:
-        plot(curves, args.data.name, args.plot)
+        reference = NERF_PAPER.get(args.data.name)
+        plot_curves(curves, args.plot, f"{args.data.name}: every 8th view held out",
+                    "LLFF test views",
+                    None if reference is None else ("NeRF paper, a GPU-day", *reference))
     return 0
 
 

@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from bench.common import machine, run_python, show_defaults, table  # noqa: E402
+from bench.common import machine, plot_curves, run_python, show_defaults, table  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "lego_blender_200"
 OUT = ROOT / "bench" / "out"
@@ -97,28 +97,6 @@ def one(size: int, background: str, budget: float, overwrite: bool,
     return row, curve
 
 
-def plot(curves: dict[str, list], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    for label, curve in curves.items():
-        seconds = [c[0] for c in curve]
-        a.plot(seconds, [c[2] for c in curve], marker="o", label=label)
-        b.plot(seconds, [c[3] for c in curve], marker="o", label=label)
-    a.set(xlabel="training wall time (s, 2 cores)", ylabel="PSNR (dB), 50 test views",
-          title="lego_blender_200 test split")
-    b.set(xlabel="training wall time (s, 2 cores)", ylabel="SSIM, 50 test views")
-    for axis in (a, b):
-        axis.grid(alpha=0.3)
-        axis.legend()
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    print(f"wrote {path}")
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="100", help="training and test widths, comma-separated "
@@ -153,7 +131,7 @@ def main() -> int:
                  "test views",
                  "test PSNR", "test SSIM"], rows))
     if args.plot is not None:
-        plot(curves, args.plot)
+        plot_curves(curves, args.plot, "lego_blender_200 test split", "50 test views")
     return 0
 
 

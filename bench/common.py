@@ -60,3 +60,31 @@ def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
             continue
         action.help = f"{help_text.rstrip()} (default: %(default)s)".lstrip()
     return parser
+
+
+def plot_curves(curves: dict[str, list], path: Path, title: str, views: str,
+                reference: tuple[str, float, float] | None = None) -> None:
+    """PSNR and SSIM against training wall time, one line per curve ([(seconds, iteration,
+    PSNR, SSIM)]), side by side; `reference` (label, PSNR, SSIM) as dashed lines."""
+    import matplotlib  # here: only the scripts that plot need it
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    for label, curve in curves.items():
+        seconds = [c[0] for c in curve]
+        a.plot(seconds, [c[2] for c in curve], marker="o", label=label)
+        b.plot(seconds, [c[3] for c in curve], marker="o", label=label)
+    if reference is not None:
+        name, psnr, ssim = reference
+        a.axhline(psnr, color="grey", linestyle="--", label=f"{name} ({psnr:g})")
+        b.axhline(ssim, color="grey", linestyle="--", label=f"{name} ({ssim:g})")
+    a.set(xlabel="training wall time (s, 2 cores)", ylabel=f"PSNR (dB), {views}", title=title)
+    b.set(xlabel="training wall time (s, 2 cores)", ylabel=f"SSIM, {views}")
+    for axis in (a, b):
+        axis.grid(alpha=0.3)
+        axis.legend()
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")

@@ -26,6 +26,7 @@ from export.format.cli import (OneLineArgumentParser, int_list, non_negative_flo
                                non_negative_int, positive_float, positive_int)
 from export.format.errors import (UserError, check_folder_writable, check_memory,
                                  check_writable, cli_entry, ensure_dir)
+from export.format.posefile import poses_to_file_frame, write_posed_npz
 from export.format.scene_model import SceneModel
 from train.colmap import is_colmap_folder
 from train.data import load_scene, save_course_npz
@@ -252,6 +253,11 @@ def _add_scene_data_arguments(p) -> None:
     p.add_argument("--downscale", type=positive_int, metavar="N",
                    help="LLFF or COLMAP folder: its images_N/ (or images/ resized N times; "
                         "default: images/)")
+    p.add_argument("--scene", choices=("object", "forward"), dest="scene_model",
+                   help="scene model of an LLFF or COLMAP capture: forward (NDC: forward-facing "
+                        "captures, the room behind included) or object (a box around an object; "
+                        "default: forward when the cameras face one way, else object; every "
+                        "other format is an object)")
     p.add_argument("--masks", type=Path, metavar="DIR",
                    help="one mask image per view (<name>.png or mask_<name>.png, white = "
                         "object): the views' alpha, for the visual hull and --background")
@@ -388,7 +394,7 @@ def _training_scene(args):
     args.random_background = True if random_background else None  # a preset field
     try:
         scene = load_scene(args.data, size=args.size, scale=args.scale, split=args.split,
-                           downscale=args.downscale,
+                           downscale=args.downscale, scene_model=args.scene_model,
                            background=RANDOM_BACKGROUND_SHOWN if random_background
                            else args.background)
         return scene if args.masks is None else apply_masks(scene, args.masks)
@@ -568,21 +574,36 @@ def _run_eval(args) -> int:
         close = None
     try:
         background = args.background or tuple(metadata.get("background", (0.0, 0.0, 0.0)))
+        capture = is_llff_folder(data) or is_colmap_folder(data)
         scene = load_scene(args.data, size=args.size, background=background, split=split,
-                           downscale=args.downscale,
-                           scale=args.scale or (None if is_llff_folder(data)
-                                                or is_colmap_folder(data)
-                                                else trained_scale(metadata)))
+                           downscale=args.downscale,  # the model's own scene model:
+                           scene_model=(metadata.get("scene_model") or {}).get("kind")
+                           if capture else None,
+                           scale=args.scale or (None if capture else trained_scale(metadata)))
         result = evaluate_views(render, views_from_scene(scene), progress=not args.quiet)
     finally:
         if close is not None:
             close()
     metrics = write_outputs(result, out, model=args.model, split=split,
                             background=scene.background)
+    cameras = write_cameras(scene, metadata, Path(out) / "cameras.npz")
     print(f"{split}: PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']:.4f} over "
           f"{len(metrics['per_view'])} views in {metrics['seconds']:.1f} s -> "
           f"{Path(out) / 'metrics.json'}")
+    if cameras is not None:
+        print(f"the views' cameras and images -> {cameras} (nerf-view MODEL.onnx --headless "
+              f"--poses {cameras} renders and scores them)")
     return 0
+
+
+def write_cameras(scene, metadata: dict, path: Path) -> Path | None:
+    """The scored views as a poses file (course .npz: images over the background, poses in
+    the frame poses files are in for this model, `posefile.poses_to_file_frame`), when they
+    share one camera; None otherwise."""
+    K = np.asarray(scene.camera(np.arange(scene.n_views)))
+    if not np.allclose(K, K[:1]):
+        return None
+    return write_posed_npz(path, scene.images, poses_to_file_frame(scene.poses, metadata), K[0])
 
 
 def trained_scale(metadata: dict) -> float | None:

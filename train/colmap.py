@@ -66,9 +66,11 @@ from PIL import Image, UnidentifiedImageError
 
 from export.format.conventions import from_file_intrinsics, scale_intrinsics
 from export.format.errors import UserError
+from export.format.scene_model import FORWARD
 from export.format.posefile import composite
 from train.images import read_image
-from train.llff import IMAGE_SUFFIXES, _box_resize, forward_scene, llff_split  # one box filter
+from train.llff import (IMAGE_SUFFIXES, _box_resize, choose_scene_model, forward_scene,  # one
+                        llff_split, object_scene)  # box filter
 from train.scene import Scene
 
 MODEL_FOLDERS = ("sparse/0", "sparse")
@@ -80,8 +82,6 @@ FORWARD_MAX_ANGLE = 45.0
 """Degrees: the largest angle between a camera's viewing direction and the mean one in a
 forward-facing capture (LLFF's captures stay within about 20°; a 360° capture's mean
 direction is short and points nowhere in particular)."""
-OBJECT_NEAR_MARGIN = 0.9
-OBJECT_FAR_MARGIN = 1.1
 UNDISTORT_HINT = "undistort first (colmap image_undistorter / pycolmap.undistort_images)"
 
 
@@ -315,7 +315,7 @@ def read_points3d(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 # --- the scene -------------------------------------------------------------------------------
 
 def load_colmap(path: str | os.PathLike, split: str | None = None, downscale: int | None = None,
-                background=(0.0, 0.0, 0.0)) -> Scene:
+                background=(0.0, 0.0, 0.0), scene_model: str | None = None) -> Scene:
     """The views of `split` (None: train) of a COLMAP folder at `downscale` (images_N/, or
     images/ resized N times; None: images/). Module docstring: the format, the conventions,
     the forward-facing rule and the split."""
@@ -353,18 +353,12 @@ def load_colmap(path: str | os.PathLike, split: str | None = None, downscale: in
     K = intrinsics[chosen]
     view_intrinsics = None if np.allclose(K, K[:1]) else K.astype(np.float32)
     names = [str(PurePosixPath(views[i].name).with_suffix("")) for i in chosen]
-    if is_forward_facing(poses):
-        # the NDC reference is the capture's first view, whichever views the split holds
-        scene = forward_scene(images, poses, intrinsics[0], bounds, chosen, names, str(path),
-                              background)
-        return dataclasses.replace(scene, intrinsics=K[0].astype(np.float32), alpha=alpha,
-                                   view_intrinsics=view_intrinsics)
-    return Scene(images=images, poses=poses[chosen].astype(np.float32),
-                 intrinsics=K[0].astype(np.float32),
-                 near=float(OBJECT_NEAR_MARGIN * bounds[:, 0].min()),
-                 far=float(OBJECT_FAR_MARGIN * bounds[:, 1].max()), name=str(path),
-                 background=tuple(background), alpha=alpha, view_intrinsics=view_intrinsics,
-                 names=names, depth_bounds=bounds[chosen].astype(np.float32), progress_views=1)
+    kind = choose_scene_model(scene_model, is_forward_facing(poses), path)
+    # the NDC reference is the capture's first view, whichever views the split holds
+    make = forward_scene if kind == FORWARD else object_scene
+    scene = make(images, poses, intrinsics[0], bounds, chosen, names, str(path), background)
+    return dataclasses.replace(scene, intrinsics=K[0].astype(np.float32), alpha=alpha,
+                               view_intrinsics=view_intrinsics)
 
 
 def camera_to_world(qvec, tvec) -> np.ndarray:

@@ -28,6 +28,7 @@ Sources, chosen by what `load_scene`'s argument is:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -39,9 +40,10 @@ from export.format.conventions import GL_TO_CV, from_file_intrinsics, scale_intr
 from export.format.errors import UserError, check_memory
 from export.format.posefile import (check_images, check_poses, composite, read_npz, read_posed_npz,
                                     write_posed_npz)
+from export.format.scene_model import FORWARD, OBJECT
 from train.images import read_image
-from train.colmap import is_colmap_folder, load_colmap
-from train.llff import is_llff_folder, load_llff
+from train.colmap import is_colmap_folder, is_forward_facing, load_colmap
+from train.llff import choose_scene_model, forward_scene, is_llff_folder, load_llff
 from train.procedural import PROCEDURAL_NAME, make_procedural_scene
 from train.scene import DEFAULT_HOLDOUT_COUNT, Scene
 from train.transforms import ALL, derive_bounds, is_transforms_source, read_split
@@ -67,6 +69,7 @@ def load_scene(
     scale: float | None = None,
     split: str | None = None,
     downscale: int | None = None,
+    scene_model: str | None = None,
 ) -> Scene:
     """Load a scene from a course/tiny_nerf `.npz`, a nerf_synthetic folder, a nerfstudio or
     instant-ngp transforms.json (or its folder), an LLFF or COLMAP folder, or "procedural".
@@ -85,6 +88,8 @@ def load_scene(
         other sources have one set of views: None or "all".
     downscale: an LLFF or COLMAP folder's images_N (`train.llff`, `train.colmap`); refused
         for the other sources, which take `size`.
+    scene_model: "object" or "forward" for an LLFF or COLMAP folder (None: from the data,
+        `train.llff.choose_scene_model`); the other sources are objects (None or "object").
     """
     background_rgb = _parse_background(background)
     if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer))
@@ -105,13 +110,17 @@ def load_scene(
         if scale is not None:
             raise UserError(f"--scale: {path} is an {kind} folder, whose scale its scene "
                             f"model sets (train/llff.py, train/colmap.py)")
-        return loader(path, split=split, downscale=downscale, background=background_rgb)
+        return loader(path, split=split, downscale=downscale, background=background_rgb,
+                      scene_model=scene_model)
+    if scene_model not in (None, OBJECT) and not (path.exists() and is_transforms_source(path)):
+        raise UserError(f"--scene {scene_model}: {path} is not a capture (an LLFF, COLMAP "
+                        f"folder or a transforms.json); its scene model is {OBJECT}")
     if downscale is not None:
         raise UserError(f"--downscale {downscale}: {path} is not an LLFF or COLMAP folder "
                         f"(poses_bounds.npy, sparse/0/); use --size for the width of its views")
     if path.exists() and is_transforms_source(path):
         return load_transforms(path, split=split, size=size, background=background_rgb,
-                               scale=scale)
+                               scale=scale, scene_model=scene_model)
     if split not in (None, ALL):
         raise UserError(f"--split {split}: {path} has one set of views (splits belong to "
                         f"nerf_synthetic folders and transforms.json files)")
@@ -186,6 +195,7 @@ def load_transforms(
     size: int | None = None,
     background: tuple[float, float, float] = (0.0, 0.0, 0.0),
     scale: float | None = None,
+    scene_model: str | None = None,
 ) -> Scene:
     """A nerf_synthetic folder or a nerfstudio / instant-ngp transforms.json (`train.transforms`
     reads and checks the files; its docstring says what every key means).
@@ -200,6 +210,10 @@ def load_transforms(
     (0.667 / 2 at the default), as lego_100.npz was made.
     transforms.json: scale default 1; near, far and the scene box from the cameras or the
     file's instant-ngp box (`transforms.derive_bounds`, whose docstring has the rule), × scale.
+    A real capture whose cameras face one way (`colmap.is_forward_facing`, RGB images) is a
+    forward scene (`llff.forward_scene`; scene_model "object" keeps the box): the frame from
+    all the file's cameras whatever the split, every view's depth bounds derive_bounds' near
+    and far (the file has none of its own).
     """
     data = read_split(path, split)
     synthetic = data.kind == "nerf_synthetic"
@@ -213,9 +227,26 @@ def load_transforms(
         found = derive_bounds(poses, file_Ks, file_sizes, data.box)
         near, far = found.near * scale, found.far * scale
         bounds = (np.asarray(found.center * scale, np.float32), found.radius * scale)
-    poses[:, :3, 3] *= scale
     Ks = np.stack(Ks).astype(np.float32)
     shared = bool(np.allclose(Ks, Ks[0], rtol=1e-6, atol=1e-6))
+    if not synthetic and choose_scene_model(scene_model, is_forward_facing(poses)
+                                            and not has_alpha, path) == FORWARD:
+        if scale != 1.0:
+            raise UserError(f"--scale: {path} is a forward-facing capture, whose scale the "
+                            f"forward scene model sets (--scene object to scale it)")
+        every = read_split(path, ALL) if data.split != ALL else data
+        names = [frame.name for frame in every.frames]
+        chosen = np.array([names.index(frame.name) for frame in data.frames])
+        all_poses = np.stack([frame.pose for frame in every.frames])
+        # one rule for every split: the frame and the bounds from all the file's cameras
+        found = derive_bounds(all_poses, [file_Ks[0]] * len(names), [file_sizes[0]] * len(names))
+        depth = np.tile([found.near, found.far], (len(names), 1))
+        scene = forward_scene(np.stack(images), all_poses, Ks[0], depth, chosen,
+                              [frame.name for frame in data.frames], str(path), background)
+        return dataclasses.replace(scene, view_intrinsics=None if shared else Ks)
+    if scene_model is not None and scene_model != OBJECT:
+        raise UserError(f"--scene {scene_model}: {path} is a nerf_synthetic folder, an object")
+    poses[:, :3, 3] *= scale
     return Scene(images=np.stack(images).astype(np.float32), poses=poses.astype(np.float32),
                  intrinsics=Ks[0], near=float(near), far=float(far), name=str(path),
                  background=tuple(float(c) for c in background),

@@ -236,7 +236,7 @@ class _Run:
         start = time.perf_counter()
         stride = 1 if full else progress_stride(self.scene.H, self.scene.W)
         result = evaluate(s.model, self.scene, self.test_idx, s.near, s.far, s.preset.n_samples,
-                          s.preset.chunk, s.device, stride)
+                          s.preset.chunk, s.device, stride=stride)
         s.model.train()
         seconds = time.perf_counter() - start
         self.evaluation_seconds += seconds

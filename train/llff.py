@@ -35,7 +35,8 @@ from PIL import Image
 
 from export.format.conventions import from_file_intrinsics, pose_from_data_frame
 from export.format.errors import UserError
-from export.format.scene_model import forward_normalisation, forward_scene_model
+from export.format.scene_model import (FORWARD, OBJECT, forward_normalisation,
+                                       forward_scene_model)
 from train.images import read_image
 from train.scene import Scene
 
@@ -95,9 +96,10 @@ def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def load_llff(path: str | os.PathLike, split: str | None = None, downscale: int | None = None,
-              background=(0.0, 0.0, 0.0)) -> Scene:
+              background=(0.0, 0.0, 0.0), scene_model: str | None = None) -> Scene:
     """The views of `split` (None: train) of an LLFF folder at `downscale` (images_N/, or
-    images/ resized N times; None: images/). Module docstring: the format and the frame."""
+    images/ resized N times; None: images/). Module docstring: the format and the frame.
+    scene_model: "forward" (None: the default) or "object" (`object_scene`: no warp)."""
     path = Path(path)
     split = split or "train"
     poses_file = path / POSES_FILE
@@ -125,8 +127,40 @@ def load_llff(path: str | os.PathLike, split: str | None = None, downscale: int 
                         f"of {poses_file}'s {full_W:g}x{full_H:g}")
     f = focal * W / full_W
     K = from_file_intrinsics([[f, 0.0, 0.5 * W], [0.0, f, 0.5 * H], [0.0, 0.0, 1.0]])
-    return forward_scene(np.stack(images), poses, K, bounds, chosen,
-                         [files[i].stem for i in chosen], str(path), background)
+    make = forward_scene if choose_scene_model(scene_model, True, path) == FORWARD else \
+        object_scene  # LLFF captures are forward-facing
+    return make(np.stack(images), poses, K, bounds, chosen, [files[i].stem for i in chosen],
+                str(path), background)
+
+
+OBJECT_NEAR_MARGIN = 0.9
+OBJECT_FAR_MARGIN = 1.1
+"""A capture treated as an object in a box (`object_scene`) samples from this times its
+nearest near bound to this times its farthest far bound."""
+
+
+def choose_scene_model(asked: str | None, forward_facing: bool, source) -> str:
+    """The scene model of a capture: `asked` ("object", "forward"; None: forward when its
+    cameras face one way, else object). Printed by `nerf-train scene`; --scene overrides."""
+    if asked not in (None, OBJECT, FORWARD):
+        raise UserError(f"--scene {asked}: {source} can be {OBJECT} or {FORWARD}")
+    return asked or (FORWARD if forward_facing else OBJECT)
+
+
+def object_scene(images: np.ndarray, poses: np.ndarray, K: np.ndarray, bounds: np.ndarray,
+                 chosen: np.ndarray, names: list[str], name: str, background=(0.0, 0.0, 0.0)
+                 ) -> Scene:
+    """A capture as an object in a box (no warp), `forward_scene`'s arguments: poses in the
+    data file's frame, samples between the bounds (OBJECT_NEAR_MARGIN, OBJECT_FAR_MARGIN),
+    the box from the cameras (`Scene.scene_bounds`)."""
+    bounds = np.asarray(bounds, np.float64)
+    return Scene(images=np.asarray(images, np.float32),
+                 poses=np.asarray(poses)[chosen].astype(np.float32),
+                 intrinsics=np.asarray(K, np.float32),
+                 near=float(OBJECT_NEAR_MARGIN * bounds[:, 0].min()),
+                 far=float(OBJECT_FAR_MARGIN * bounds[:, 1].max()), name=name,
+                 background=tuple(background), names=list(names),
+                 depth_bounds=bounds[chosen].astype(np.float32), progress_views=1)
 
 
 def forward_scene(images: np.ndarray, poses: np.ndarray, K: np.ndarray, bounds: np.ndarray,

@@ -140,9 +140,12 @@ PRESETS: dict[str, ScenePreset] = {
 SCENE_MODEL_CHANGES: dict[tuple[str, str], dict] = {
     # Forward-facing captures in NDC (t ∈ [0, 1] linear in disparity): 64 samples beat 128 in
     # a fixed time (each step is cheaper, and a sample step already spans a fine depth at the
-    # near end), and the distortion loss turns the fog such scenes start as into surfaces,
-    # which early termination then skips behind (BENCHMARKS.md, "Session 12").
-    ("fast", "forward"): {"n_samples": 64, "distortion_weight": 0.01, "occupancy_warmup": 64},
+    # near end); the distortion loss turns the fog such scenes start as into surfaces, which
+    # the occupancy grid (refreshed from step 64: no visual hull prunes these scenes) and
+    # early termination then skip; a light TV penalty smooths what 17 views leave open
+    # (BENCHMARKS.md, "Session 12").
+    ("fast", "forward"): {"n_samples": 64, "distortion_weight": 0.002, "tv_weight": 0.01,
+                          "occupancy_warmup": 64},
 }
 """Preset fields that a scene model changes, per (preset, scene model kind), unless the
 command line sets them (`for_scene_model`)."""

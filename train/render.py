@@ -14,7 +14,8 @@ from export.format.progress import progress_bar
 
 from export.format.conventions import psnr
 from export.format.errors import UserError, check_writable
-from export.format.posefile import read_poses_file, render_camera, write_posed_npz
+from export.format.posefile import (poses_to_model_frame, read_poses_file, render_camera,
+                                    write_posed_npz)
 from export.format.scene_model import SceneModel
 from train.checkpoint import build_model, load_checkpoint, scene_render_config
 from train.fast import render_rays
@@ -81,8 +82,9 @@ def render_poses_file(checkpoint, poses_path, out_path, chunk=2**15, device="cpu
     K, (H, W) = render_camera(data, render_config["intrinsics"],
                               (render_config["height"], render_config["width"]))
     images, depth, opacity, scores = [], [], [], []
-    for i, pose in enumerate(progress_bar(data["poses"], desc="render", unit="view",
-                                  disable=not progress)):
+    model_poses = poses_to_model_frame(data["poses"], render_config)
+    for i, pose in enumerate(progress_bar(model_poses, desc="render", unit="view",
+                                          disable=not progress)):
         r = render_view(model, pose, K, H, W, render_config["near"], render_config["far"],
                         render_config["n_samples"], chunk, device,
                         SceneModel.from_dict(render_config["scene_model"]))

@@ -19,7 +19,8 @@ import numpy as np
 from export.format.conventions import psnr, view_intrinsics
 from export.format.errors import (UserError, atomic_folder, atomic_path, check_folder_writable,
                                   check_writable)
-from export.format.posefile import read_poses_file, render_camera, write_posed_npz
+from export.format.posefile import (poses_to_model_frame, read_poses_file, render_camera,
+                                    write_posed_npz)
 from export.format.runtime import DEFAULT_CHUNK
 from viewer.camera_path import forward_spiral, is_forward
 from viewer.compositor import Compositor
@@ -225,8 +226,9 @@ def render_poses(model, poses, out: Path, width=None, height=None,
     with HeadlessRenderer(model, settings) as renderer, \
             (atomic_folder(out, stale="view_[0-9][0-9][0-9]*.png") if to_folder
              else contextlib.nullcontext()) as folder:
-        for i, pose in enumerate(progress_bar(data["poses"], desc="render", unit="view",
-                                      disable=not progress)):
+        model_poses = poses_to_model_frame(data["poses"], metadata)
+        for i, pose in enumerate(progress_bar(model_poses, desc="render", unit="view",
+                                              disable=not progress)):
             frame = renderer.render(pose, target_hw[0], target_hw[1], K)
             images.append(frame.rgb)
             depth.append(frame.depth)

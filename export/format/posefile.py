@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from export.format.conventions import from_file_intrinsics, scale_intrinsics, to_file_intrinsics
+from export.format.conventions import (from_file_intrinsics, pose_from_data_frame,
+                                       pose_to_data_frame, scale_intrinsics, to_file_intrinsics)
 from export.format.errors import UserError, atomic_path
 
 ROTATION_TOL = 1e-3
@@ -193,6 +194,30 @@ def render_camera(data: dict, intrinsics, train_hw: tuple[int, int]) -> tuple[np
     if "intrinsics" in data:
         return np.asarray(data["intrinsics"], np.float64), hw
     return scale_intrinsics(intrinsics, tuple(train_hw), hw), hw
+
+
+def warped_frame(metadata: dict) -> bool:
+    """Whether a model's poses files are in its data file's frame rather than its own: a
+    forward-facing model's world is the loader's normalisation of the capture
+    (export/format/scene_model.py), which no file of the user's is in."""
+    return (metadata.get("scene_model") or {}).get("kind") == "forward"
+
+
+def poses_to_model_frame(poses, metadata: dict) -> np.ndarray:
+    """A poses file's cameras [N, 4, 4] in the model's world frame (`warped_frame`: through
+    its data_from_world; otherwise the file is in the model's frame already)."""
+    poses = np.asarray(poses, np.float64)
+    if not warped_frame(metadata):
+        return poses
+    return pose_from_data_frame(poses, metadata.get("data_from_world", np.eye(4)))
+
+
+def poses_to_file_frame(poses, metadata: dict) -> np.ndarray:
+    """The inverse of `poses_to_model_frame`: what a poses file written for the model holds."""
+    poses = np.asarray(poses, np.float64)
+    if not warped_frame(metadata):
+        return poses
+    return pose_to_data_frame(poses, metadata.get("data_from_world", np.eye(4)))
 
 
 def write_posed_npz(path: str | Path, images, poses, intrinsics, **extra) -> Path:

@@ -81,30 +81,36 @@ def test_metrics_json_and_the_checkpoint_share_one_schema(scene32, tmp_path):
     assert [it for it, _ in on_disk["curve"]] == [0, 2] and len(on_disk["time_curve"]) == 2
 
 
-def test_periodic_evaluations_stay_within_their_share_of_the_run(scene32, monkeypatch):
-    """On a fake clock where a step takes 1 s and an evaluation 1 s: evaluating every iteration
-    would be half the run; the loop skips periodic evaluations to keep them within the preset's
-    eval_share, and still evaluates at the end. Without a share, every one runs."""
+def fake_clock(monkeypatch, step: float, evaluation: float) -> None:
+    """train.fit_scene on a fake clock: each training step takes `step` seconds, an
+    evaluation `evaluation` seconds × the share of the views' pixels it renders (1/stride²)."""
     from train import fit_scene
 
     clock = {"now": 0.0}
     monkeypatch.setattr(fit_scene.time, "perf_counter", lambda: clock["now"])
     evaluate, choose_step = fit_scene.evaluate, fit_scene.choose_step
 
-    def timed_evaluate(*args, **kwargs):
-        clock["now"] += 1.0
-        return evaluate(*args, **kwargs)
+    def timed_evaluate(*args, stride=1, **kwargs):
+        clock["now"] += evaluation / stride ** 2
+        return evaluate(*args, stride=stride, **kwargs)
 
     def timed_step(preset):
-        step = choose_step(preset)
+        real_step = choose_step(preset)
 
-        def one_second(state, iteration):
-            clock["now"] += 1.0
-            return step(state, iteration)
-        return one_second
+        def timed(state, iteration):
+            clock["now"] += step
+            return real_step(state, iteration)
+        return timed
 
     monkeypatch.setattr(fit_scene, "evaluate", timed_evaluate)
     monkeypatch.setattr(fit_scene, "choose_step", timed_step)
+
+
+def test_periodic_evaluations_stay_within_their_share_of_the_run(scene32, monkeypatch):
+    """On a fake clock where a step takes 1 s and an evaluation 1 s: evaluating every iteration
+    would be half the run; the loop skips periodic evaluations to keep them within the preset's
+    eval_share, and still evaluates at the end. Without a share, every one runs."""
+    fake_clock(monkeypatch, step=1.0, evaluation=1.0)
     preset = small_preset(iterations=150, eval_every=1, n_samples=8, rays_per_batch=64,
                           eval_share=0.1)
     result = train_scene(scene32, preset, progress=False)
@@ -122,26 +128,7 @@ def test_a_time_budget_holds_the_last_evaluation(scene32, monkeypatch):
     """Fake clock: a step takes 1 s, an evaluation 30 s (× the share of the pixels it
     renders). With --time-budget 100 the run, its last evaluation included, ends within 5 %
     of the budget, not at budget + the last evaluation."""
-    from train import fit_scene
-
-    clock = {"now": 0.0}
-    monkeypatch.setattr(fit_scene.time, "perf_counter", lambda: clock["now"])
-    evaluate, choose_step = fit_scene.evaluate, fit_scene.choose_step
-
-    def timed_evaluate(model, scene, test_idx, near, far, n_samples, chunk, device, stride=1):
-        clock["now"] += 30.0 / stride ** 2
-        return evaluate(model, scene, test_idx, near, far, n_samples, chunk, device, stride)
-
-    def timed_step(preset):
-        step = choose_step(preset)
-
-        def one_second(state, iteration):
-            clock["now"] += 1.0
-            return step(state, iteration)
-        return one_second
-
-    monkeypatch.setattr(fit_scene, "evaluate", timed_evaluate)
-    monkeypatch.setattr(fit_scene, "choose_step", timed_step)
+    fake_clock(monkeypatch, step=1.0, evaluation=30.0)
     preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8, rays_per_batch=64)
     result = train_scene(scene32, preset, time_budget=100.0, progress=False)
     assert 0.8 * 100.0 <= result.seconds <= 1.05 * 100.0, result.time_curve

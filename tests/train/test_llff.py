@@ -160,5 +160,50 @@ def test_bad_inputs_are_one_line(tmp_path, case, words):
 
 
 def test_downscale_is_refused_for_other_data():
-    with pytest.raises(UserError, match="not an LLFF folder"):
+    with pytest.raises(UserError, match="not an LLFF or COLMAP folder"):
         load_scene("procedural", downscale=2)
+    with pytest.raises(UserError, match="--scene forward"):
+        load_scene("procedural", scene_model="forward")
+
+
+def test_scene_object_keeps_the_files_frame_and_no_warp(tmp_path):
+    root, file_poses = write_llff(tmp_path / "llff", n_views=10)
+    scene = load_scene(root, downscale=2, split="all", scene_model="object")
+    assert scene.scene_model is None and scene.data_from_world is None
+    np.testing.assert_allclose(scene.poses, file_poses, atol=1e-5)
+    assert scene.near == pytest.approx(0.9 * 2.0) and scene.far == pytest.approx(1.1 * 9.0)
+
+
+def write_transforms(root: Path, poses: np.ndarray, test=(0, 8)) -> Path:
+    """A nerfstudio transforms.json of the LLFF fixture's images_2 views (OpenGL axes), with
+    train/test file lists."""
+    import json
+
+    from export.format.conventions import GL_TO_CV
+
+    frames = [{"file_path": f"images_2/IMG_{i:03d}.png",
+               "transform_matrix": (pose @ GL_TO_CV).tolist()} for i, pose in enumerate(poses)]
+    names = [frame["file_path"] for frame in frames]
+    data = {"fl_x": FOCAL / 2, "fl_y": FOCAL / 2, "w": FULL_W // 2, "h": FULL_H // 2,
+            "frames": frames, "test_filenames": [names[i] for i in test],
+            "train_filenames": [n for i, n in enumerate(names) if i not in test]}
+    (root / "transforms.json").write_text(json.dumps(data))
+    return root / "transforms.json"
+
+
+def test_a_forward_facing_transforms_json_is_a_forward_scene_in_one_frame(tmp_path):
+    """A real capture as a transforms.json: the forward scene model, and the same normalised
+    frame and NDC camera whichever split is loaded (the frame comes from all its cameras)."""
+    root, file_poses = write_llff(tmp_path / "llff", n_views=10)
+    path = write_transforms(root, file_poses)
+    train = load_scene(path, split="train")
+    test = load_scene(path, split="test")
+    assert train.scene_model.kind == FORWARD and test.scene_model == train.scene_model
+    np.testing.assert_allclose(train.data_from_world, test.data_from_world, atol=1e-9)
+    back = pose_to_data_frame(test.poses, test.data_from_world)
+    np.testing.assert_allclose(back, file_poses[[0, 8]], atol=1e-5)
+    assert train.n_views == 8 and train.progress_views == 1
+    boxed = load_scene(path, split="train", scene_model="object")
+    assert boxed.scene_model is None
+    with pytest.raises(UserError, match="--scale"):
+        load_scene(path, split="train", scale=2.0)

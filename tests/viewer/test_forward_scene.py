@@ -107,3 +107,51 @@ def test_headless_frame_matches_the_torch_reference(forward_model, gl_ctx, view)
     np.testing.assert_allclose(frame.opacity, reference.opacity.numpy(), rtol=0,
                                atol=RENDER_ATOL)
     np.testing.assert_allclose(frame.depth, reference.depth.numpy(), rtol=0, atol=RENDER_ATOL)
+
+
+@pytest.mark.gl
+def test_an_llff_folder_trains_exports_scores_and_renders_from_its_cameras(tmp_path, capsys):
+    """End to end on a hand-made LLFF folder: `nerf-train scene` (forward scene model, train
+    split), `nerf-export`, `nerf-train eval` of the checkpoint and of the ONNX file on the test
+    split (the same scores), and the cameras.npz eval writes, in the capture's own frame,
+    rendered by `nerf-view --headless --poses` to the same PSNR."""
+    import json
+    import re
+
+    from export import cli as export_cli
+    from tests.train.test_llff import write_llff
+    from train import cli as train_cli
+    from viewer import cli as view_cli
+
+    root, _ = write_llff(tmp_path / "capture", n_views=10, factors=(4,))
+    run = tmp_path / "run"
+    assert train_cli.main(["scene", str(root), "--downscale", "4", "--preset", "fast",
+                           "--iterations", "30", "--eval-every", "30", "--out", str(run),
+                           "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "scene model forward" in printed
+    checkpoint = json.loads((run / "metrics.json").read_text())
+    assert checkpoint["holdout"] == [4]  # one of the 8 training views: the middle one
+    assert export_cli.main([str(run / "checkpoint.pt"), "-o", str(run / "model.onnx")]) == 0
+    scores = {}
+    for name, model in (("pt", run / "checkpoint.pt"), ("onnx", run / "model.onnx")):
+        assert train_cli.main(["eval", str(model), str(root), "--downscale", "4", "--out",
+                               str(tmp_path / f"eval_{name}"), "--quiet"]) == 0
+        scores[name] = json.loads((tmp_path / f"eval_{name}" / "metrics.json").read_text())
+    assert scores["pt"]["split"] == "test" and len(scores["pt"]["per_view"]) == 2  # 0, 8
+    assert scores["onnx"]["psnr"] == pytest.approx(scores["pt"]["psnr"], abs=0.01)
+    capsys.readouterr()
+    cameras = tmp_path / "eval_onnx" / "cameras.npz"
+    assert view_cli.main([str(run / "model.onnx"), "--headless", "--poses", str(cameras),
+                          "--out", str(tmp_path / "views.npz")]) == 0
+    mean = re.search(r"mean PSNR ([\d.]+) dB", capsys.readouterr().out)
+    assert mean and float(mean.group(1)) == pytest.approx(scores["onnx"]["psnr"], abs=0.01)
+
+
+def test_meshes_of_a_warped_scene_are_refused_in_one_line(forward_model, tmp_path, capsys):
+    from export import cli as export_cli
+    from tests.conftest import refused
+
+    refused(capsys, lambda: export_cli.main([str(forward_model["onnx"]), "--mesh",
+                                             str(tmp_path / "m.ply")]), "forward", "--scene object")
+    assert not (tmp_path / "m.ply").exists()
