@@ -577,8 +577,8 @@ def _run_eval(args) -> int:
         capture = is_llff_folder(data) or is_colmap_folder(data)
         scene = load_scene(args.data, size=args.size, background=background, split=split,
                            downscale=args.downscale,  # the model's own scene model:
-                           scene_model=(metadata.get("scene_model") or {}).get("kind")
-                           if capture else None,
+                           scene_model=SceneModel.from_dict(metadata.get("scene_model"),
+                                                            str(args.model)).kind,
                            scale=args.scale or (None if capture else trained_scale(metadata)))
         result = evaluate_views(render, views_from_scene(scene), progress=not args.quiet)
     finally:

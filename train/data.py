@@ -210,8 +210,8 @@ def load_transforms(
     (0.667 / 2 at the default), as lego_100.npz was made.
     transforms.json: scale default 1; near, far and the scene box from the cameras or the
     file's instant-ngp box (`transforms.derive_bounds`, whose docstring has the rule), × scale.
-    A real capture whose cameras face one way (`colmap.is_forward_facing`, RGB images) is a
-    forward scene (`llff.forward_scene`; scene_model "object" keeps the box): the frame from
+    A real capture whose cameras face one way (`colmap.is_forward_facing`; RGB images that do
+    not show a uniform background, `shows_background`) is a forward scene (`llff.forward_scene`; scene_model "object" keeps the box): the frame from
     all the file's cameras whatever the split, every view's depth bounds derive_bounds' near
     and far (the file has none of its own).
     """
@@ -229,8 +229,9 @@ def load_transforms(
         bounds = (np.asarray(found.center * scale, np.float32), found.radius * scale)
     Ks = np.stack(Ks).astype(np.float32)
     shared = bool(np.allclose(Ks, Ks[0], rtol=1e-6, atol=1e-6))
-    if not synthetic and choose_scene_model(scene_model, is_forward_facing(poses)
-                                            and not has_alpha, path) == FORWARD:
+    real = not has_alpha and not shows_background(images, background)
+    if not synthetic and choose_scene_model(scene_model, real and is_forward_facing(poses),
+                                            path) == FORWARD:
         if scale != 1.0:
             raise UserError(f"--scale: {path} is a forward-facing capture, whose scale the "
                             f"forward scene model sets (--scene object to scale it)")
@@ -254,6 +255,20 @@ def load_transforms(
                  view_intrinsics=None if shared else Ks,
                  names=[frame.name for frame in data.frames], bounds=bounds,
                  data_from_world=_undo_scale(None, scale))
+
+
+UNIFORM_BACKGROUND_SHARE = 0.05
+"""A capture whose views show their background colour (within 2/255) in at least this share
+of the pixels is an object over a uniform background (`hull.foreground_mask`'s rule), not a
+photographed place."""
+
+
+def shows_background(images, background) -> bool:
+    """Whether the views [N][H, W, 3] show the uniform `background` (UNIFORM_BACKGROUND_SHARE)."""
+    colour = np.asarray(background, np.float32)
+    share = np.mean([float((np.abs(np.asarray(view) - colour).max(axis=-1) <= 2.0 / 255.0)
+                           .mean()) for view in images])
+    return bool(share >= UNIFORM_BACKGROUND_SHARE)
 
 
 def _load_views(data, size: int | None, background):

@@ -46,7 +46,8 @@ def llff_rows(n_views: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 def write_llff(root: Path, n_views: int = 10, factors=(2,), full: bool = False,
                rows: np.ndarray | None = None) -> tuple[Path, np.ndarray]:
     """An LLFF folder with images_<factor>/ (and images/ when `full`) of n_views PNGs whose
-    colour encodes the view index; returns (folder, the OpenCV poses)."""
+    colour (20 + 10·i, so none is the black background) encodes the view index; returns
+    (folder, the OpenCV poses)."""
     root.mkdir(parents=True, exist_ok=True)
     made, poses = llff_rows(n_views)
     np.save(root / "poses_bounds.npy", made if rows is None else rows)
@@ -54,7 +55,7 @@ def write_llff(root: Path, n_views: int = 10, factors=(2,), full: bool = False,
         folder = root / ("images" if factor == 1 else f"images_{factor}")
         folder.mkdir(exist_ok=True)
         for i in range(n_views):
-            pixels = np.full((FULL_H // factor, FULL_W // factor, 3), 10 * i, np.uint8)
+            pixels = np.full((FULL_H // factor, FULL_W // factor, 3), 20 + 10 * i, np.uint8)
             Image.fromarray(pixels).save(folder / f"IMG_{i:03d}.png")
     return root, poses
 
@@ -73,8 +74,8 @@ def test_views_intrinsics_and_split(tmp_path):
     test = load_scene(root, downscale=2, split="test")
     assert train.names == [f"IMG_{i:03d}" for i in range(10) if i % 8]
     assert test.names == ["IMG_000", "IMG_008"]
-    # the images are the files of those views (colour 10·i)
-    np.testing.assert_allclose(test.images[1, 0, 0], [80 / 255] * 3, atol=1e-6)
+    # the images are the files of those views (colour 20 + 10·i)
+    np.testing.assert_allclose(test.images[1, 0, 0], [100 / 255] * 3, atol=1e-6)
     assert train.images.shape == (8, FULL_H // 2, FULL_W // 2, 3)
     # hwf's focal at full size, halved; the principal point at the centre, pixel centres at
     # integers (the file's W/2 − ½)
@@ -108,7 +109,7 @@ def test_images_resized_when_images_n_is_missing(tmp_path):
     root, _ = write_llff(tmp_path / "llff", n_views=9, factors=(), full=True)
     scene = load_scene(root, downscale=4, split="test")
     assert scene.images.shape == (2, FULL_H // 4, FULL_W // 4, 3)
-    np.testing.assert_allclose(scene.images[1], 80 / 255, atol=1e-6)
+    np.testing.assert_allclose(scene.images[1], 100 / 255, atol=1e-6)
     np.testing.assert_allclose(scene.intrinsics[0, 0], FOCAL / 4, rtol=1e-6)
 
 
@@ -207,3 +208,21 @@ def test_a_forward_facing_transforms_json_is_a_forward_scene_in_one_frame(tmp_pa
     assert boxed.scene_model is None
     with pytest.raises(UserError, match="--scale"):
         load_scene(path, split="train", scale=2.0)
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--downscale", "3"], ["--downscale 3", "images_3"]),
+    (["--downscale", "2", "--size", "10"], ["--size", "LLFF"]),
+    (["--downscale", "2", "--masks", "MISSING"], ["mask"]),
+    (["--downscale", "2", "--split", "val"], ["--split val"]),
+])
+def test_bad_llff_options_are_one_line_and_write_nothing(tmp_path, capsys, argv, words):
+    from tests.conftest import refused
+    from train import cli
+
+    root, _ = write_llff(tmp_path / "llff", n_views=10)
+    argv = [str(tmp_path / "nowhere") if a == "MISSING" else a for a in argv]
+    out = tmp_path / "run"
+    refused(capsys, lambda: cli.main(["scene", str(root), "--preset", "fast", "--out", str(out),
+                                      *argv]), *words)
+    assert not out.exists()

@@ -123,9 +123,9 @@ def test_an_llff_folder_trains_exports_scores_and_renders_from_its_cameras(tmp_p
     from train import cli as train_cli
     from viewer import cli as view_cli
 
-    root, _ = write_llff(tmp_path / "capture", n_views=10, factors=(4,))
+    root, _ = write_llff(tmp_path / "capture", n_views=10, factors=(2,))
     run = tmp_path / "run"
-    assert train_cli.main(["scene", str(root), "--downscale", "4", "--preset", "fast",
+    assert train_cli.main(["scene", str(root), "--downscale", "2", "--preset", "fast",
                            "--iterations", "30", "--eval-every", "30", "--out", str(run),
                            "--quiet"]) == 0
     printed = capsys.readouterr().out
@@ -135,7 +135,7 @@ def test_an_llff_folder_trains_exports_scores_and_renders_from_its_cameras(tmp_p
     assert export_cli.main([str(run / "checkpoint.pt"), "-o", str(run / "model.onnx")]) == 0
     scores = {}
     for name, model in (("pt", run / "checkpoint.pt"), ("onnx", run / "model.onnx")):
-        assert train_cli.main(["eval", str(model), str(root), "--downscale", "4", "--out",
+        assert train_cli.main(["eval", str(model), str(root), "--downscale", "2", "--out",
                                str(tmp_path / f"eval_{name}"), "--quiet"]) == 0
         scores[name] = json.loads((tmp_path / f"eval_{name}" / "metrics.json").read_text())
     assert scores["pt"]["split"] == "test" and len(scores["pt"]["per_view"]) == 2  # 0, 8
