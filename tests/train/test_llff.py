@@ -226,3 +226,15 @@ def test_bad_llff_options_are_one_line_and_write_nothing(tmp_path, capsys, argv,
     refused(capsys, lambda: cli.main(["scene", str(root), "--preset", "fast", "--out", str(out),
                                       *argv]), *words)
     assert not out.exists()
+
+
+def test_an_object_over_a_uniform_background_stays_an_object(tmp_path):
+    """Forward-facing cameras over a black background (an object shot from one side): the
+    box, not the forward warp, however the cameras point."""
+    root, file_poses = write_llff(tmp_path / "llff", n_views=10)
+    for image in (root / "images_2").iterdir():
+        pixels = np.zeros((FULL_H // 2, FULL_W // 2, 3), np.uint8)
+        pixels[5:12, 8:20] = 200  # the object; the rest is the background
+        Image.fromarray(pixels).save(image)
+    scene = load_scene(write_transforms(root, file_poses), split="train")
+    assert scene.scene_model is None
