@@ -142,10 +142,10 @@ SCENE_MODEL_CHANGES: dict[tuple[str, str], dict] = {
     # a fixed time (each step is cheaper, and a sample step already spans a fine depth at the
     # near end); the distortion loss turns the fog such scenes start as into surfaces, which
     # the occupancy grid (refreshed from step 64: no visual hull prunes these scenes) and
-    # early termination then skip; a light TV penalty smooths what 17 views leave open
-    # (BENCHMARKS.md, "Session 12").
-    ("fast", "forward"): {"n_samples": 64, "distortion_weight": 0.002, "tv_weight": 0.01,
-                          "occupancy_warmup": 64},
+    # early termination then skip. A TV penalty (0.01) helped alone but, with it, cost a
+    # quarter of the steps (its dense gradients) and 0.5 dB at 300 s (BENCHMARKS.md,
+    # "Session 12").
+    ("fast", "forward"): {"n_samples": 64, "distortion_weight": 0.002, "occupancy_warmup": 64},
 }
 """Preset fields that a scene model changes, per (preset, scene model kind), unless the
 command line sets them (`for_scene_model`)."""

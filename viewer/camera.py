@@ -37,6 +37,11 @@ def _horizontal_frame(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(up, e1)
 
 
+def _wrapped(degrees: float) -> float:
+    """An angle in (−180, 180]."""
+    return degrees - 360.0 * math.ceil((degrees - 180.0) / 360.0)
+
+
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """Camera-to-world [4, 4] float64 at `eye` looking at `target`, OpenCV axes, no roll about
     `up` (x right = forward × up, y down = forward × right, z forward)."""
@@ -60,13 +65,16 @@ class OrbitCamera:
     rotate_speed: degrees per pixel dragged. pan_speed: world units per pixel per unit radius
     (1/fx makes a drag move the look-at point exactly with the mouse). zoom_factor: radius ratio
     per scroll step. min_radius / max_radius: clamps for zoom (default radius/100, radius·100).
+    max_swing: degrees the azimuth and the elevation may move from the values given (None:
+    free): a forward-facing capture is only seen from near its cameras.
     The values given here are what `reset()` returns to.
     """
 
     def __init__(self, target=(0.0, 0.0, 0.0), radius: float = 4.0, azimuth: float = 0.0,
                  elevation: float = 30.0, up=(0.0, 0.0, 1.0), *, rotate_speed: float = 0.25,
                  pan_speed: float = 0.002, zoom_factor: float = 1.1,
-                 min_radius: float | None = None, max_radius: float | None = None):
+                 min_radius: float | None = None, max_radius: float | None = None,
+                 max_swing: float | None = None):
         if not (math.isfinite(radius) and radius > 0):
             raise ValueError(f"radius must be a positive number, got {radius}")
         if not zoom_factor > 1.0:
@@ -82,6 +90,9 @@ class OrbitCamera:
         if not 0 < self.min_radius <= self.max_radius:
             raise ValueError(f"need 0 < min_radius <= max_radius, got "
                              f"{self.min_radius}, {self.max_radius}")
+        if max_swing is not None and not max_swing > 0:
+            raise ValueError(f"max_swing must be > 0 degrees, got {max_swing}")
+        self.max_swing = None if max_swing is None else float(max_swing)
         self._initial = (float(radius), float(azimuth), float(elevation))
         self.reset()
 
@@ -137,11 +148,18 @@ class OrbitCamera:
         """Drag the scene: dx > 0 (mouse right) lowers azimuth, so the camera moves to its left
         and the scene turns right with the mouse; dy > 0 (mouse down, window y grows downwards)
         raises elevation, so the camera rises and the scene tips down with the mouse.
-        Azimuth is kept in (−180, 180]; elevation is clamped to ±89°."""
+        Azimuth is kept in (−180, 180]; elevation is clamped to ±89°, and both to ±max_swing
+        about their initial values when it is set."""
         azimuth = self.azimuth - dx_pixels * self.rotate_speed
-        self.azimuth = azimuth - 360.0 * math.ceil((azimuth - 180.0) / 360.0)
-        self.elevation = float(np.clip(self.elevation + dy_pixels * self.rotate_speed,
-                                       -MAX_ELEVATION, MAX_ELEVATION))
+        elevation = self.elevation + dy_pixels * self.rotate_speed
+        if self.max_swing is not None:  # the turn so far (within ±max_swing) plus this one
+            _, azimuth0, elevation0 = self._initial
+            turned = _wrapped(self.azimuth - azimuth0) - dx_pixels * self.rotate_speed
+            azimuth = azimuth0 + float(np.clip(turned, -self.max_swing, self.max_swing))
+            elevation = float(np.clip(elevation, elevation0 - self.max_swing,
+                                      elevation0 + self.max_swing))
+        self.azimuth = _wrapped(azimuth)
+        self.elevation = float(np.clip(elevation, -MAX_ELEVATION, MAX_ELEVATION))
 
     def pan(self, dx_pixels: float, dy_pixels: float) -> None:
         """Drag the scene sideways: the look-at point (and camera) move against the mouse in the

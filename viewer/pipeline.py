@@ -29,6 +29,7 @@ Two calling conventions, one per level:
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -316,13 +317,34 @@ def up_vector(poses) -> np.ndarray:
     return up
 
 
+FORWARD_MIN_SWING = 10.0
+"""Degrees a forward-facing model's orbit may at least turn from its first camera."""
+
+
+def forward_limits(metadata: dict) -> dict:
+    """OrbitCamera limits that keep a forward-facing model's camera near its captured frustum:
+    swings of twice the largest angle between two training cameras seen from the focus point
+    (scene_center; at least FORWARD_MIN_SWING), and zoom within ½–2× the first camera's
+    distance."""
+    poses = np.asarray(metadata["poses"], np.float64)
+    offsets = poses[:, :3, 3] - np.asarray(metadata["scene_center"], np.float64)
+    units = offsets / np.linalg.norm(offsets, axis=1, keepdims=True)
+    spread = math.degrees(math.acos(float(np.clip((units @ units[0]).min(), -1.0, 1.0))))
+    radius = float(np.linalg.norm(offsets[0]))
+    return {"max_swing": max(FORWARD_MIN_SWING, 2.0 * spread), "min_radius": 0.5 * radius,
+            "max_radius": 2.0 * radius}
+
+
 def orbit_camera(metadata: dict, azimuth: float | None = None, elevation: float | None = None,
                  radius: float | None = None) -> OrbitCamera:
     """An OrbitCamera around the scene centre, up from `up_vector` of the training poses, that
     resets to the first training pose and starts there, or at the given azimuth / elevation
     (degrees about the up axis; clamped to ±MAX_ELEVATION) / radius where given."""
     poses = np.asarray(metadata["poses"], dtype=np.float64)
-    camera = OrbitCamera.from_pose(poses[0], metadata["scene_center"], up_vector(poses))
+    options = forward_limits(metadata) if (metadata.get("scene_model") or {}).get(
+        "kind") == "forward" else {}
+    camera = OrbitCamera.from_pose(poses[0], metadata["scene_center"], up_vector(poses),
+                                   **options)
     if radius is not None:
         camera.radius = float(radius)
     if azimuth is not None:

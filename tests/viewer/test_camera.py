@@ -156,3 +156,15 @@ def test_rejects_impossible_values():
         OrbitCamera(zoom_factor=1.0)
     with pytest.raises(ValueError, match="target"):
         OrbitCamera.from_pose(np.eye(4), (0, 0, 0))
+
+
+def test_max_swing_keeps_the_camera_near_where_it_started():
+    camera = OrbitCamera(radius=2.0, azimuth=170.0, elevation=10.0, max_swing=15.0)
+    camera.rotate(-400.0, 400.0)  # 100° each way: azimuth past ±180, elevation up
+    assert camera.azimuth == pytest.approx(-175.0)  # 170 + 15, wrapped
+    assert camera.elevation == pytest.approx(25.0)
+    camera.rotate(800.0, -800.0)
+    assert camera.azimuth == pytest.approx(155.0) and camera.elevation == pytest.approx(-5.0)
+    free = OrbitCamera(radius=2.0, azimuth=170.0, elevation=10.0)
+    free.rotate(-400.0, 0.0)
+    assert free.azimuth == pytest.approx(-90.0)

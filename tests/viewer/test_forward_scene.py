@@ -155,3 +155,21 @@ def test_meshes_of_a_warped_scene_are_refused_in_one_line(forward_model, tmp_pat
     refused(capsys, lambda: export_cli.main([str(forward_model["onnx"]), "--mesh",
                                              str(tmp_path / "m.ply")]), "forward", "--scene object")
     assert not (tmp_path / "m.ply").exists()
+
+
+def test_the_window_orbit_of_a_forward_model_pivots_at_the_focus_and_stays_near(forward_model):
+    from viewer.pipeline import orbit_camera
+
+    metadata = open_model(forward_model["onnx"]).metadata
+    camera = orbit_camera(metadata)
+    np.testing.assert_allclose(camera.target, metadata["scene_center"])
+    np.testing.assert_allclose(camera.eye(), forward_model["poses"][0][:3, 3], atol=1e-9)
+    assert camera.max_swing is not None and camera.max_swing < 45.0
+    camera.rotate(5000.0, 5000.0)
+    camera.zoom(-100)
+    assert camera.radius == pytest.approx(2.0 * np.linalg.norm(
+        forward_model["poses"][0][:3, 3] - metadata["scene_center"]))
+    eye = camera.eye() - np.asarray(metadata["scene_center"])
+    first = forward_model["poses"][0][:3, 3] - np.asarray(metadata["scene_center"])
+    angle = np.degrees(np.arccos(eye @ first / np.linalg.norm(eye) / np.linalg.norm(first)))
+    assert angle <= np.sqrt(2) * camera.max_swing + 1e-6
