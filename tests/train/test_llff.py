@@ -216,15 +216,15 @@ def test_a_forward_facing_transforms_json_is_a_forward_scene_in_one_frame(tmp_pa
     (["--downscale", "2", "--masks", "MISSING"], ["mask"]),
     (["--downscale", "2", "--split", "val"], ["--split val"]),
 ])
-def test_bad_llff_options_are_one_line_and_write_nothing(tmp_path, capsys, argv, words):
-    from tests.conftest import refused
+def test_bad_llff_options_are_one_line_and_write_nothing(tmp_path, capsys, battery, argv,
+                                                        words):
     from train import cli
 
     root, _ = write_llff(tmp_path / "llff", n_views=10)
     argv = [str(tmp_path / "nowhere") if a == "MISSING" else a for a in argv]
     out = tmp_path / "run"
-    refused(capsys, lambda: cli.main(["scene", str(root), "--preset", "fast", "--out", str(out),
-                                      *argv]), *words)
+    battery.refused(capsys, lambda: cli.main(["scene", str(root), "--preset", "fast",
+                                              "--out", str(out), *argv]), *words)
     assert not out.exists()
 
 

@@ -148,12 +148,13 @@ def test_an_llff_folder_trains_exports_scores_and_renders_from_its_cameras(tmp_p
     assert mean and float(mean.group(1)) == pytest.approx(scores["onnx"]["psnr"], abs=0.01)
 
 
-def test_meshes_of_a_warped_scene_are_refused_in_one_line(forward_model, tmp_path, capsys):
+def test_meshes_of_a_warped_scene_are_refused_in_one_line(forward_model, tmp_path, capsys,
+                                                          battery):
     from export import cli as export_cli
-    from tests.conftest import refused
 
-    refused(capsys, lambda: export_cli.main([str(forward_model["onnx"]), "--mesh",
-                                             str(tmp_path / "m.ply")]), "forward", "--scene object")
+    battery.refused(capsys, lambda: export_cli.main([str(forward_model["onnx"]), "--mesh",
+                                                     str(tmp_path / "m.ply")]),
+                    "forward", "--scene object")
     assert not (tmp_path / "m.ply").exists()
 
 
