@@ -69,8 +69,8 @@ from export.format.errors import UserError
 from export.format.scene_model import FORWARD
 from export.format.posefile import composite
 from train.images import read_image
-from train.llff import (IMAGE_SUFFIXES, _box_resize, choose_scene_model, forward_scene,  # one
-                        llff_split, object_scene)  # box filter
+from train.llff import (IMAGE_SUFFIXES, box_resize, choose_scene_model, forward_scene,
+                        llff_split, object_scene)
 from train.scene import Scene
 
 MODEL_FOLDERS = ("sparse/0", "sparse")
@@ -345,7 +345,7 @@ def load_colmap(path: str | os.PathLike, split: str | None = None, downscale: in
     for index in chosen:
         pixels = read_image(files[index])
         if resize:
-            pixels = _box_resize(pixels, downscale)
+            pixels = box_resize(pixels, downscale)
         alphas.append(pixels[..., 3] if pixels.shape[-1] == 4 else np.ones((H, W), np.float32))
         images.append(composite(pixels, background))
     images, alpha = np.stack(images).astype(np.float32), np.stack(alphas).astype(np.float32)

@@ -113,7 +113,7 @@ def load_llff(path: str | os.PathLike, split: str | None = None, downscale: int 
     for index in chosen:
         pixels = read_image(files[index])[..., :3]
         if resize:
-            pixels = _box_resize(pixels, downscale)
+            pixels = box_resize(pixels, downscale)
         if size is None:
             size = pixels.shape[:2]
         elif pixels.shape[:2] != size:
@@ -221,8 +221,10 @@ def _nonempty(files: list[Path], folder: Path) -> list[Path]:
     return files
 
 
-def _box_resize(pixels: np.ndarray, factor: int) -> np.ndarray:
-    """[H, W, 3] float -> [H // factor, W // factor, 3] with Pillow's box filter."""
+def box_resize(pixels: np.ndarray, factor: int) -> np.ndarray:
+    """[H, W, C] float -> [H // factor, W // factor, C] with Pillow's box filter: one view at a
+    time as it is read, the LLFF and COLMAP loaders' images/ at --downscale N (train.data's
+    resize_images holds every view at once and takes a width; it imports this module)."""
     H, W = pixels.shape[:2]
     size = (max(1, W // factor), max(1, H // factor))
     channels = [np.asarray(Image.fromarray(np.ascontiguousarray(pixels[..., c]), mode="F")
