@@ -5,7 +5,8 @@ modules pull in matplotlib, ~1 s on top of torch (0.9–1.3 s measured on the 2-
 which `--help`, a bad argument and `make-scene` need not pay. torch itself (~3 s) loads with
 the presets (`--preset` lists them), whose model configs live in the torch modules.
 
-Length: one parser and one runner per command (image, scene, eval, render, make-scene, demo),
+Length: one parser and one runner per command (image, scene, eval, render, make-scene, demo;
+`poses` lives in `train.poses_command`, the first command split out),
 plus the scene command's resume rules; every function is short, the module is long because
 the commands are many. Splitting it per command is the next step when a command is added.
 """
@@ -34,9 +35,10 @@ from train.images import load_image
 from train.io import write_json
 from train.llff import is_llff_folder
 from train.masks import apply_masks
+from train.poses_command import add_poses_parser
 from train.procedural import make_procedural_scene
 
-TRAIN_EXTRA = ("torch", "matplotlib", "skimage")
+TRAIN_EXTRA = ("torch", "matplotlib", "skimage", "pycolmap")
 """The [train] extra's modules (pyproject.toml) that the commands import. The plain install
 (the viewer) has none of them: without one, every command (and --help, whose --preset choices
 live in torch modules) is one line saying what to install, exit 2, not a traceback."""
@@ -696,6 +698,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_parser(sub)
     _add_render_parser(sub)
     _add_eval_parser(sub)
+    add_poses_parser(sub, _command)
     _add_make_scene_parser(sub)
     _add_demo_parser(sub)
     return parser

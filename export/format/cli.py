@@ -30,7 +30,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if ("default" in text or action.default in (None, False, argparse.SUPPRESS)
+        if ("default" in text or any(action.default is v for v in (None, False, argparse.SUPPRESS))
                 or action.option_strings == [] or "%(default)" in text):
             return text
         return f"{text} (default: %(default)s)"

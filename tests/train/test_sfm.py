@@ -1,0 +1,197 @@
+"""train.sfm: a small textured capture rendered here goes through COLMAP (pycolmap) and comes back
+within stated tolerances of its true cameras; the camera checks flag a camera moved wrong."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is not installed (the [train] extra)")
+
+from train.sfm import (CameraCheck, MAX_DISAGREEMENT_DEG, align_cameras, check_cameras,  # noqa: E402
+                       pair_list, recover_poses, rotation_angle_deg, umeyama)
+from train.sfm_options import SfmOptions  # noqa: E402
+
+ROOM = np.array([[-2.0, -2.0, 0.0], [2.0, 2.0, 3.0]])
+"""The capture: the inside of a box room, every wall, the floor and the ceiling textured."""
+TARGET = np.array([0.0, -2.0, 1.1])
+
+
+def look_at(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """[4, 4] camera-to-world, OpenCV axes (x right, y down, z forward)."""
+    forward = np.asarray(target, float) - position
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, down, forward], axis=1)
+    pose[:3, 3] = position
+    return pose
+
+
+def _texture(seed: int, size: int = 48) -> np.ndarray:
+    """[size, size, 3] random colours; looked up bilinearly, blobs that SIFT finds."""
+    return np.random.default_rng(seed).random((size, size, 3)).astype(np.float32)
+
+
+def _lookup(texture: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    n = texture.shape[0] - 1
+    x, y = np.clip(u, 0, 1) * n, np.clip(v, 0, 1) * n
+    x0, y0 = np.minimum(x.astype(int), n - 1), np.minimum(y.astype(int), n - 1)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    top = texture[y0, x0] * (1 - fx) + texture[y0, x0 + 1] * fx
+    bottom = texture[y0 + 1, x0] * (1 - fx) + texture[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def render_room(pose: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """[H, W, 3] uint8 view of the textured room (pixel centres at integers, as the project's)."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    pixels = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(K).T
+    directions = pixels @ pose[:3, :3].T
+    origin = pose[:3, 3]
+    best = np.full((height, width), np.inf)
+    colour = np.zeros((height, width, 3), np.float32)
+    extent = ROOM[1] - ROOM[0]
+    for axis in range(3):
+        for side in range(2):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (ROOM[side, axis] - origin[axis]) / directions[..., axis]
+            hit = origin + t[..., None] * directions
+            others = [a for a in range(3) if a != axis]
+            inside = (t > 0) & np.all([(hit[..., a] >= ROOM[0, a] - 1e-9)
+                                       & (hit[..., a] <= ROOM[1, a] + 1e-9) for a in others], axis=0)
+            closer = inside & (t < best)
+            coords = [(hit[..., a] - ROOM[0, a]) / extent[a] for a in others]
+            face = _lookup(_texture(10 * axis + side), coords[0], coords[1])
+            fine = _lookup(_texture(100 + 10 * axis + side, 160), coords[0], coords[1])
+            colour[closer] = (0.6 * face + 0.4 * fine)[closer]
+            best = np.where(closer, t, best)
+    return (np.clip(colour, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def room_capture(folder: Path, views: int = 8, width: int = 240, height: int = 180,
+                 suffix: str = ".png") -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Write `views` photos of the room into `folder`; returns (names, poses [N, 4, 4], K)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    focal = 0.8 * width
+    K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
+    names, poses = [], []
+    for i in range(views):
+        angle = 2 * math.pi * i / views
+        position = np.array([0.6 * math.cos(angle), 0.9 + 0.3 * math.sin(angle),
+                             1.2 + 0.25 * math.sin(2 * angle)])
+        pose = look_at(position, TARGET + np.array([0.4 * math.sin(angle), 0.0, 0.0]))
+        name = f"view_{i:02d}{suffix}"
+        Image.fromarray(render_room(pose, K, width, height)).save(folder / name)
+        names.append(name)
+        poses.append(pose)
+    return names, np.stack(poses), K
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """The room captured and reconstructed once for the module (~5 s on 2 cores)."""
+    root = tmp_path_factory.mktemp("room")
+    names, poses, K = room_capture(root / "images")
+    result = recover_poses(root / "images", names, root / "work",
+                           SfmOptions(camera_model="PINHOLE", quiet=True), log=lambda _: None)
+    return root, names, poses, K, result
+
+
+def recovered_poses(reconstruction, names) -> np.ndarray:
+    poses = []
+    for name in names:
+        image = reconstruction.find_image_with_name(name)
+        pose = np.eye(4)
+        pose[:3] = image.cam_from_world().inverse().matrix()
+        poses.append(pose)
+    return np.stack(poses)
+
+
+def test_room_capture_comes_back_within_tolerance_of_the_true_cameras(room):
+    root, names, poses, K, result = room
+    assert result.registered == names and not result.dropped
+    errors = align_cameras(recovered_poses(result.reconstruction, names), poses)
+    # tolerances: 8 views at 240×180 of a rendered room; fern's goal is 0.5° and 1 %
+    assert np.median(errors.rotation_deg) < 0.5, errors.rotation_deg
+    assert np.max(errors.centre_fraction) < 0.01, errors.centre_fraction
+    camera = next(iter(result.reconstruction.cameras.values()))
+    np.testing.assert_allclose(camera.focal_length_x, K[0, 0], rtol=0.02)
+    assert result.reconstruction.compute_mean_reprojection_error() < 1.0
+
+
+def test_every_camera_of_the_room_passes_its_checks(room):
+    _, names, _, _, result = room
+    for name in names:
+        check = result.checks[name]
+        assert check.problem is None, (name, check)
+        assert check.neighbours >= 3 and check.disagreement_deg < 1.0, check
+
+
+def test_a_camera_turned_wrong_is_flagged_by_its_neighbours(room):
+    root, names, _, _, result = room
+    model = pycolmap.Reconstruction(result.reconstruction)
+    image = model.find_image_with_name(names[3])
+    frame = model.frame(image.frame_id)
+    turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.0, 0.0, math.sin(math.radians(6)),
+                                                          math.cos(math.radians(6))])),
+                            np.zeros(3))
+    frame.rig_from_world = turn * frame.rig_from_world  # 12° about the optical axis
+    checks = check_cameras(model, result.database, names)
+    assert checks[names[3]].disagreement_deg > MAX_DISAGREEMENT_DEG, checks[names[3]]
+    assert "disagrees" in checks[names[3]].problem
+    assert checks[names[0]].problem is None
+
+
+def test_camera_check_problems_name_the_reason():
+    assert CameraCheck("a", registered=False).problem == "not registered"
+    assert "points" in CameraCheck("a", True, reprojection_px=0.5, points=3).problem
+    assert "reprojection" in CameraCheck("a", True, reprojection_px=9.0, points=300).problem
+    assert CameraCheck("a", True, reprojection_px=0.5, points=300, disagreement_deg=0.2,
+                       neighbours=5).problem is None
+
+
+def test_pair_lists():
+    names = [f"{i}" for i in range(14)]
+    assert len(pair_list(names, "exhaustive")) == 14 * 13 // 2
+    sequential = pair_list(names, "sequential")
+    assert ("0", "10") in sequential and ("0", "11") not in sequential
+    assert pair_list(names, "auto") == pair_list(names, "exhaustive")
+    assert pair_list(names, "auto", sequential=True) == sequential
+
+
+def test_umeyama_recovers_a_similarity():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(10, 3))
+    angle = 0.7
+    R = np.array([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0],
+                  [0, 0, 1]])
+    moved = 2.5 * points @ R.T + np.array([1.0, -2.0, 0.5])
+    scale, rotation, translation = umeyama(points, moved)
+    np.testing.assert_allclose(scale, 2.5, rtol=1e-9)
+    np.testing.assert_allclose(rotation, R, atol=1e-9)
+    np.testing.assert_allclose(translation, [1.0, -2.0, 0.5], atol=1e-9)
+
+
+def test_align_cameras_measures_rotation_and_centre_errors():
+    poses = np.stack([np.eye(4) for _ in range(4)])
+    poses[:, :3, 3] = [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    errors = align_cameras(poses, poses)
+    np.testing.assert_allclose(errors.rotation_deg, 0, atol=1e-6)
+    np.testing.assert_allclose(errors.centre_fraction, 0, atol=1e-9)
+    worse = poses.copy()
+    worse[1, :3, 3] += [0.0, 0.0, 0.1]
+    assert errors.centre_fraction.max() < align_cameras(worse, poses).centre_fraction.max()
+
+
+def test_rotation_angle():
+    angle = math.radians(30)
+    R = np.array([[1, 0, 0], [0, math.cos(angle), -math.sin(angle)],
+                  [0, math.sin(angle), math.cos(angle)]])
+    assert rotation_angle_deg(R) == pytest.approx(30.0, abs=1e-9)
