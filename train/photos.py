@@ -99,7 +99,6 @@ def prepare_photos(photos: list[Path], out: Path, one_size: bool = True,
                 size = upright.size
                 if orientation != 1:
                     exif = image.getexif()
-                    exif.get_ifd(0x8769)  # keep the Exif sub-IFD (focal length) when rewriting
                     exif[ORIENTATION_TAG] = 1
                     _save(upright, out / photo.name, exif)
                     rotated.append(photo.name)

@@ -75,7 +75,7 @@ def run_poses(args) -> int:
         else:
             prepared = prepare_photos(photos, staging, one_size=not args.camera_per_image,
                                       quiet=args.quiet)
-        result = recover_poses(staging, prepared.names, work, options)
+        result = recover_poses(staging, prepared.names, work, options, source=source)
         recorded = dataclasses.asdict(options) | {"fps": args.fps if video else None}
         summary = write_dataset(result, staging, tmp, source, recorded)
         for scratch in (staging, work):
@@ -89,6 +89,12 @@ def _report(summary: dict, result, prepared, out: Path, seconds: float) -> None:
     print(f"poses: {summary['registered']} / {summary['images']} images registered · mean "
           f"reprojection error {summary['mean_reprojection_px']:.2f} px · {summary['points']} "
           f"points · {seconds:.1f} s ({stages})")
+    exif = [focal for focal, from_exif in result.focal_priors if from_exif]
+    if len(exif) == len(result.focal_priors):
+        print(f"poses: focal length started from the EXIF of the photos ({_pixels(exif)})")
+    else:
+        print(f"poses: {len(result.focal_priors) - len(exif)} camera(s) without an EXIF focal "
+              "length started from 1.2 × the longer side (COLMAP's guess), refined in mapping")
     if prepared.rotated:
         print(f"poses: {len(prepared.rotated)} photo(s) turned upright from their EXIF orientation")
     for what in prepared.dropped:
@@ -102,3 +108,8 @@ def _report(summary: dict, result, prepared, out: Path, seconds: float) -> None:
     print(f"wrote {out}/: images/{undistorted}, sparse/0, transforms.json, points3D.ply, "
           "colmap/, poses.json")
     print(f"next: nerf-train scene {out} --out runs/{out.name}")
+
+
+def _pixels(focals: list[float]) -> str:
+    low, high = min(focals), max(focals)
+    return f"{low:.0f} px" if round(low) == round(high) else f"{low:.0f}–{high:.0f} px"

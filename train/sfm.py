@@ -43,8 +43,9 @@ from export.format.errors import UserError
 from export.format.progress import progress_bar
 from train.sfm_options import EXHAUSTIVE_MAX, PAIRS_PER_BLOCK, SEQUENTIAL_OVERLAP, SfmOptions
 
-QUIET_LOG_LEVEL = 2
-"""COLMAP's glog level while the stages run: errors only (its INFO lines would bury the bars)."""
+QUIET_LOG_LEVEL = 3
+"""COLMAP's glog level while the stages run: fatal only (its INFO lines would bury the bars,
+its ERROR lines repeat what the UserError then says in one line)."""
 NEIGHBOURS = 5
 MIN_PAIR_INLIERS = 30
 """A pair counts as a neighbour for the agreement check with at least this many verified matches."""
@@ -106,6 +107,9 @@ class SfmResult:
     seconds: dict[str, float] = field(default_factory=dict)
     """Wall seconds per stage."""
     database: Path | None = None
+    focal_priors: list[tuple[float, bool]] = field(default_factory=list)
+    """Per camera, the focal length (px) mapping started from and whether it came from EXIF
+    (else COLMAP's guess, 1.2 × the longer side)."""
 
     @property
     def registered(self) -> list[str]:
@@ -126,35 +130,37 @@ def pair_list(names: list[str], matcher: str, sequential: bool = False) -> list[
 
 
 def recover_poses(image_dir: Path, names: list[str], work: Path, options: SfmOptions,
-                  log=print) -> SfmResult:
+                  log=print, source: Path | None = None) -> SfmResult:
     """Run the stages of the module docstring on `names` in `image_dir`; scratch in `work`
-    (the database and the models; kept for the caller to copy).
+    (the database and the models; kept for the caller to copy). source: what the messages
+    name (the user's folder or video; default image_dir).
 
     Raises UserError when no model can be built (too few matches)."""
     with quiet_colmap(QUIET_LOG_LEVEL):
-        return _recover_poses(image_dir, names, work, options, log)
+        return _recover_poses(image_dir, names, work, options, log, source or image_dir)
 
 
-def _recover_poses(image_dir, names, work, options, log) -> SfmResult:
+def _recover_poses(image_dir, names, work, options, log, source) -> SfmResult:
     pycolmap.set_random_seed(options.seed)
     work.mkdir(parents=True, exist_ok=True)
     database = work / "database.db"
     seconds = {}
     with _stage(seconds, "extract"):
-        _extract(database, image_dir, names, options)
+        priors = _extract(database, image_dir, names, options)
     with _stage(seconds, "match"):
         pairs = pair_list(names, options.matcher, options.sequential)
         _match(database, pairs, work, options, "match")
     with _stage(seconds, "map"):
         reconstruction = _map(database, image_dir, work / "sparse", names, options)
     if reconstruction is None:
-        raise UserError(f"{image_dir}: no two images matched well enough to start a model "
+        raise UserError(f"{source}: no two images matched well enough to start a model "
                         "(the photos need more overlap; try --matcher exhaustive or a larger "
                         "--max-size)")
     with _stage(seconds, "check"):
         checks = check_cameras(reconstruction, database, names, options.seed)
     retry = [name for name in names if checks[name].problem]
-    result = SfmResult(reconstruction, checks, seconds=seconds, database=database)
+    result = SfmResult(reconstruction, checks, seconds=seconds, database=database,
+                       focal_priors=priors)
     if retry:
         log(f"poses: retrying {len(retry)} image(s): " + "; ".join(
             f"{name} ({checks[name].problem})" for name in retry[:6])
@@ -173,7 +179,7 @@ def _recover_poses(image_dir, names, work, options, log) -> SfmResult:
             if image is not None and image.has_pose:
                 reconstruction.deregister_frame(image.frame_id)
     if reconstruction.num_reg_images() < 2:
-        raise UserError(f"{image_dir}: only {reconstruction.num_reg_images()} image(s) could "
+        raise UserError(f"{source}: only {reconstruction.num_reg_images()} image(s) could "
                         "be registered (the photos need more overlap and texture; try "
                         "--matcher exhaustive or a larger --max-size)")
     return result
@@ -282,7 +288,9 @@ def _database(path: Path):
         db.close()
 
 
-def _extract(database: Path, image_dir: Path, names: list[str], options: SfmOptions) -> None:
+def _extract(database: Path, image_dir: Path, names: list[str],
+             options: SfmOptions) -> list[tuple[float, bool]]:
+    """Features into the database; returns each camera's (focal prior, from EXIF)."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = options.camera_model
     mode = pycolmap.CameraMode.PER_IMAGE if options.camera_per_image else pycolmap.CameraMode.SINGLE
@@ -304,6 +312,9 @@ def _extract(database: Path, image_dir: Path, names: list[str], options: SfmOpti
                                       extraction_options=extraction,
                                       device=pycolmap.Device.cpu)
             bar.update(len(chunk))
+    with _database(database) as db:
+        return [(float(camera.mean_focal_length()), bool(camera.has_prior_focal_length))
+                for camera in db.read_all_cameras()]
 
 
 def _match(database: Path, pairs: list[tuple[str, str]], work: Path, options: SfmOptions,
