@@ -195,3 +195,33 @@ def test_rotation_angle():
     R = np.array([[1, 0, 0], [0, math.cos(angle), -math.sin(angle)],
                   [0, math.sin(angle), math.cos(angle)]])
     assert rotation_angle_deg(R) == pytest.approx(30.0, abs=1e-9)
+
+
+def test_a_camera_that_fails_its_check_is_retried_and_one_that_keeps_failing_is_dropped(
+        tmp_path, monkeypatch):
+    import train.sfm as sfm
+
+    names, _, _ = room_capture(tmp_path / "images", views=6, width=200, height=150)
+    real = sfm.check_cameras
+    calls = []
+
+    def flagged(reconstruction, database, names_, seed=0):
+        checks = real(reconstruction, database, names_, seed)
+        calls.append(checks[names[2]].registered)
+        if len(calls) == 1:  # the first pass: names[2] as if never registered
+            reconstruction.deregister_frame(
+                reconstruction.find_image_with_name(names[2]).frame_id)
+            checks[names[2]] = CameraCheck(names[2], registered=False)
+        checks[names[4]].disagreement_deg, checks[names[4]].neighbours = 20.0, 3  # always wrong
+        return checks
+
+    monkeypatch.setattr(sfm, "check_cameras", flagged)
+    result = recover_poses(tmp_path / "images", names, tmp_path / "work",
+                           SfmOptions(camera_model="PINHOLE", quiet=True), log=lambda _: None)
+    assert result.retried == [names[2], names[4]]
+    assert calls == [True, True]  # the second pass registered names[2], taken out above
+    assert names[2] in result.registered and names[4] not in result.registered
+    assert "disagrees with its 3 neighbours by 20.0°" in result.dropped[names[4]]
+    image = result.reconstruction.find_image_with_name(names[4])
+    assert image is None or not image.has_pose  # out of the model, not only out of the list
+    assert result.reconstruction.num_reg_images() == len(names) - 1
