@@ -31,7 +31,6 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +40,8 @@ import pycolmap
 
 from export.format.errors import UserError
 from export.format.progress import progress_bar
-from train.sfm_options import EXHAUSTIVE_MAX, PAIRS_PER_BLOCK, SEQUENTIAL_OVERLAP, SfmOptions
+from train.sfm_options import (BAR_STEPS, EXHAUSTIVE_MAX, MIN_IMAGES_PER_CALL, MIN_PAIRS_PER_CALL,
+                               SEQUENTIAL_OVERLAP, SfmOptions)
 
 QUIET_LOG_LEVEL = 3
 """COLMAP's glog level while the stages run: fatal only (its INFO lines would bury the bars,
@@ -302,7 +302,7 @@ def _extract(database: Path, image_dir: Path, names: list[str],
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = options.max_size
     extraction.num_threads = options.threads
-    batch = max(1, 2 * (os.cpu_count() or 1))
+    batch = max(MIN_IMAGES_PER_CALL, math.ceil(len(names) / BAR_STEPS))
     with progress_bar(total=len(names), desc="extract", unit="img", disable=options.quiet,
                       leave=False) as bar:
         for start in range(0, len(names), batch):
@@ -326,8 +326,9 @@ def _match(database: Path, pairs: list[tuple[str, str]], work: Path, options: Sf
     pairs_file = work / "pairs.txt"
     with progress_bar(total=len(pairs), desc=desc, unit="pair", disable=options.quiet,
                       leave=False) as bar:
-        for start in range(0, len(pairs), PAIRS_PER_BLOCK):
-            block = pairs[start:start + PAIRS_PER_BLOCK]
+        size = max(MIN_PAIRS_PER_CALL, math.ceil(len(pairs) / BAR_STEPS))
+        for start in range(0, len(pairs), size):
+            block = pairs[start:start + size]
             pairs_file.write_text("".join(f"{a} {b}\n" for a, b in block))
             pairing = pycolmap.ImportedPairingOptions()
             pairing.match_list_path = str(pairs_file)

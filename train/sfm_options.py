@@ -11,8 +11,12 @@ EXHAUSTIVE_MAX = 100
 """`--matcher auto` matches every pair up to this many images (≤ 4950 pairs), else sequentially."""
 SEQUENTIAL_OVERLAP = 10
 """Sequential matching pairs each image with this many successors (COLMAP's default)."""
-PAIRS_PER_BLOCK = 64
-"""Pairs matched per pycolmap call: the match progress bar moves once a block."""
+BAR_STEPS = 10
+"""Extraction and matching run in about this many pycolmap calls, so that their bars move; each
+call costs a start-up (fern: batches of 4 images cost ~3 s more than one call, BENCHMARKS.md
+"Session 13"), so a call takes at least MIN_IMAGES_PER_CALL images / MIN_PAIRS_PER_CALL pairs."""
+MIN_IMAGES_PER_CALL = 8
+MIN_PAIRS_PER_CALL = 128
 
 @dataclass
 class SfmOptions:
