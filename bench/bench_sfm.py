@@ -5,6 +5,7 @@ LLFF test views (0, 8, 16: IMG_4026, IMG_4034, IMG_4042, theirs from the same Sf
 
     python bench/bench_sfm.py                       # fern photos, 300 s trainings
     python bench/bench_sfm.py --budget 0            # SfM and the alignment only
+    python bench/bench_sfm.py --budget 0 --others   # + the rendered room (forward, 360°), a video
 
 The SfM dataset goes to bench/out/sfm_fern/<name>/ and the runs beside bench_llff's
 (bench/out/llff_<data>_<downscale>_<budget>s/); --overwrite replaces them. Runs one after the
@@ -70,6 +71,56 @@ def plain_pycolmap(photos: Path, work: Path) -> dict:
             "seconds": seconds, "total": time.perf_counter() - start}
 
 
+def other_captures(photos: Path, out: Path) -> list[list]:
+    """Captures beyond the fern photos, through the whole command, against their true cameras:
+    the project's rendered room, forward-facing and 360° (train.room: 24 views at 320×240), and
+    the fern photos as a video (20 frames at 2 fps, H.264: the video route, sequential
+    matching) against LLFF's poses."""
+    import imageio_ffmpeg
+    from PIL import Image
+
+    from train.room import room_capture
+
+    rows = []
+    for kind in ("forward", "orbit"):
+        folder = out / f"room_{kind}"
+        names, poses, _ = room_capture(folder / "photos", views=24, width=320, height=240,
+                                       kind=kind)
+        rows.append(_through_poses(f"room, {kind} (rendered)", folder / "photos",
+                                   folder / "data", poses, names, []))
+    frames = sorted(p for p in photos.iterdir() if p.suffix.lower() in (".jpg", ".png"))
+    video = out / "fern.mp4"
+    first = np.asarray(Image.open(frames[0]).convert("RGB"))
+    writer = imageio_ffmpeg.write_frames(str(video), first.shape[1::-1], fps=2, quality=8,
+                                         macro_block_size=4)
+    writer.send(None)
+    for frame in frames:
+        writer.send(np.ascontiguousarray(np.asarray(Image.open(frame).convert("RGB"))))
+    writer.close()
+    known, _, _ = read_poses_bounds(FERN / "poses_bounds.npy")
+    names = [f"fern_{i + 1:05d}.jpg" for i in range(len(frames))]
+    rows.append(_through_poses("fern photos as a 2 fps video", video, out / "fern_video",
+                               known, names, ["--fps", "2"]))
+    return rows
+
+
+def _through_poses(label, source, data, poses, names, extra) -> list:
+    start = time.perf_counter()
+    run_python(["-m", "train", "poses", str(source), "--out", str(data), "--quiet", *extra])
+    wall = time.perf_counter() - start
+    summary = json.loads((data / "poses.json").read_text())
+    got_names, got, _ = recovered_poses(data)
+    rows = [names.index(name) for name in got_names]
+    errors = align_cameras(got, poses[rows])
+    worst = max(summary["cameras"].values(), key=lambda c: c["disagreement_deg"] or 0)
+    return [label, f"{summary['registered']} / {summary['images']}",
+            ", ".join(summary["dropped"]) or "-", summary["mean_reprojection_px"],
+            round(float(np.median(errors.rotation_deg)), 3),
+            round(float(errors.rotation_deg.max()), 3),
+            f"{100 * errors.centre_fraction.max():.2f} %", worst["disagreement_deg"],
+            round(wall, 1)]
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--photos", type=Path, default=FERN / "photos")
@@ -82,6 +133,8 @@ def main() -> int:
     p.add_argument("--llff-downscale", type=int, default=8)
     p.add_argument("--poses-args", default="", help="extra `nerf-train poses` options")
     p.add_argument("--overwrite", action="store_true", help="replace earlier outputs")
+    p.add_argument("--others", action="store_true",
+                   help="also the rendered room (forward, 360°) and the fern photos as a video")
     p.add_argument("--baseline", action="store_true",
                    help="first time pycolmap's plain defaults on the same photos")
     args = show_defaults(p).parse_args()
@@ -127,6 +180,14 @@ def main() -> int:
                   f"{100 * errors.centre_fraction.max():.2f} %",
                   f"{100 * np.median(errors.centre_fraction):.2f} %",
                   f"{np.median(fx) / width * hwf[0, 1] / hwf[0, 2]:.4f}" if width else "?"]]))
+    if args.others:
+        folder = OUT / "sfm_fern" / "others"
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        print(table(["capture", "registered", "dropped", "reproj px", "rot median °",
+                     "rot max °", "centre max", "worst neighbour disagreement °", "command s"],
+                    other_captures(args.photos, folder)), flush=True)
     if args.budget <= 0:
         return 0
     results = []

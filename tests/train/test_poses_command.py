@@ -13,11 +13,11 @@ from PIL import Image
 from export.format.conventions import GL_TO_CV, pose_to_data_frame
 from train.cli import main
 from train.data import load_scene
+from train.room import FORWARD_TARGET, look_at, render_room, room_capture
 
 pytest.importorskip("pycolmap", reason="pycolmap is not installed (the [train] extra)")
 
 from tests.train.test_photos import noise_image, write_video  # noqa: E402
-from tests.train.test_sfm import look_at, render_room, room_capture, TARGET  # noqa: E402
 from train.sfm import align_cameras  # noqa: E402
 
 
@@ -83,7 +83,7 @@ def test_a_video_goes_through_sequential_matching(tmp_path):
     frames = []
     for i in range(24):  # 2 s at 12 fps, a slow sideways walk
         position = np.array([-0.5 + i / 23, 0.9, 1.2 + 0.1 * math.sin(i / 4)])
-        frames.append(render_room(look_at(position, TARGET), K, 200, 150))
+        frames.append(render_room(look_at(position, FORWARD_TARGET), K, 200, 150))
     video = write_video(tmp_path / "walk.mp4", frames, fps=12)
     out = tmp_path / "data"
     assert main(["poses", str(video), "--fps", "4", "--out", str(out), "--quiet"]) == 0

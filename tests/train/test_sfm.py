@@ -8,91 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
 
 pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is not installed (the [train] extra)")
 
 from train.sfm import (CameraCheck, MAX_DISAGREEMENT_DEG, align_cameras, check_cameras,  # noqa: E402
                        pair_list, recover_poses, rotation_angle_deg, umeyama)
+from train.room import room_capture  # noqa: E402
 from train.sfm_options import SfmOptions  # noqa: E402
-
-ROOM = np.array([[-2.0, -2.0, 0.0], [2.0, 2.0, 3.0]])
-"""The capture: the inside of a box room, every wall, the floor and the ceiling textured."""
-TARGET = np.array([0.0, -2.0, 1.1])
-
-
-def look_at(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """[4, 4] camera-to-world, OpenCV axes (x right, y down, z forward)."""
-    forward = np.asarray(target, float) - position
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, down, forward], axis=1)
-    pose[:3, 3] = position
-    return pose
-
-
-def _texture(seed: int, size: int = 48) -> np.ndarray:
-    """[size, size, 3] random colours; looked up bilinearly, blobs that SIFT finds."""
-    return np.random.default_rng(seed).random((size, size, 3)).astype(np.float32)
-
-
-def _lookup(texture: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    n = texture.shape[0] - 1
-    x, y = np.clip(u, 0, 1) * n, np.clip(v, 0, 1) * n
-    x0, y0 = np.minimum(x.astype(int), n - 1), np.minimum(y.astype(int), n - 1)
-    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
-    top = texture[y0, x0] * (1 - fx) + texture[y0, x0 + 1] * fx
-    bottom = texture[y0 + 1, x0] * (1 - fx) + texture[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
-
-
-def render_room(pose: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """[H, W, 3] uint8 view of the textured room (pixel centres at integers, as the project's)."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    pixels = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(K).T
-    directions = pixels @ pose[:3, :3].T
-    origin = pose[:3, 3]
-    best = np.full((height, width), np.inf)
-    colour = np.zeros((height, width, 3), np.float32)
-    extent = ROOM[1] - ROOM[0]
-    for axis in range(3):
-        for side in range(2):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (ROOM[side, axis] - origin[axis]) / directions[..., axis]
-            hit = origin + t[..., None] * directions
-            others = [a for a in range(3) if a != axis]
-            inside = (t > 0) & np.all([(hit[..., a] >= ROOM[0, a] - 1e-9)
-                                       & (hit[..., a] <= ROOM[1, a] + 1e-9) for a in others], axis=0)
-            closer = inside & (t < best)
-            coords = [(hit[..., a] - ROOM[0, a]) / extent[a] for a in others]
-            face = _lookup(_texture(10 * axis + side), coords[0], coords[1])
-            fine = _lookup(_texture(100 + 10 * axis + side, 160), coords[0], coords[1])
-            colour[closer] = (0.6 * face + 0.4 * fine)[closer]
-            best = np.where(closer, t, best)
-    return (np.clip(colour, 0, 1) * 255 + 0.5).astype(np.uint8)
-
-
-def room_capture(folder: Path, views: int = 8, width: int = 240, height: int = 180,
-                 suffix: str = ".png") -> tuple[list[str], np.ndarray, np.ndarray]:
-    """Write `views` photos of the room into `folder`; returns (names, poses [N, 4, 4], K)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    focal = 0.8 * width
-    K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
-    names, poses = [], []
-    for i in range(views):
-        angle = 2 * math.pi * i / views
-        position = np.array([0.6 * math.cos(angle), 0.9 + 0.3 * math.sin(angle),
-                             1.2 + 0.25 * math.sin(2 * angle)])
-        pose = look_at(position, TARGET + np.array([0.4 * math.sin(angle), 0.0, 0.0]))
-        name = f"view_{i:02d}{suffix}"
-        Image.fromarray(render_room(pose, K, width, height)).save(folder / name)
-        names.append(name)
-        poses.append(pose)
-    return names, np.stack(poses), K
-
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
