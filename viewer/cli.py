@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from export.format.cli import (OneLineArgumentParser, finite_float, int_list,
+from export.format.cli import (OneLineArgumentParser, finite_float, int_at_least, int_list,
                                non_negative_float, positive_float, positive_int)
 from export.format.errors import UserError, check_writable, cli_entry
 from export.format.posefile import read_poses_file
@@ -22,6 +22,7 @@ from viewer.path_formats import (NGP_OFFSET, NGP_SCALE, check_path_file_options,
 from viewer.pipeline import (DEFAULT_BLOCK_SAMPLES, WINDOW_EARLY_STOP, RenderSettings,
                              check_render_memory)
 from viewer.script import MAX_WINDOW_SIDE, load_script
+from viewer.site import site_server, write_site
 
 EPILOG = """\
 window controls: left-drag rotate · right-drag or shift+drag pan · scroll zoom · R reset ·
@@ -93,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "headless. Needs OpenGL 4.3 with compute shaders (Mesa llvmpipe works).",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("model", type=Path, help="model.onnx written by nerf-export")
+    p.add_argument("model", type=Path, nargs="?",
+                   help="model.onnx written by nerf-export (not with --serve)")
     p.add_argument("--headless", action="store_true",
                    help="render to --out without a window (EGL, no display needed)")
     p.add_argument("--out", type=Path,
@@ -152,7 +154,36 @@ def build_parser() -> argparse.ArgumentParser:
     window.add_argument("--screenshot-dir", type=Path, default=Path("."),
                         help="where S saves screenshots and W writes the camera path "
                              "(camera_path-*.json; default: here)")
+    web = p.add_argument_group("browser")
+    web.add_argument("--web", type=Path, metavar="SITE_DIR",
+                     help="write a static site that shows the model in a browser "
+                          "(onnxruntime-web + WebGL2); open it with --serve")
+    web.add_argument("--overwrite", action="store_true",
+                     help="--web: replace the files of an existing site")
+    web.add_argument("--serve", type=Path, metavar="SITE_DIR",
+                     help="serve a --web site on localhost (COOP/COEP headers: WASM threads)")
+    web.add_argument("--port", type=int_at_least(0), default=8000,
+                     help="--serve: the port (0: any free one)")
     return p
+
+
+def _web(args) -> int:
+    """--web / --serve: the browser viewer (viewer/site.py); nothing else of the command runs."""
+    if args.web:
+        write_site(args.model, args.web, overwrite=args.overwrite)
+        print(f"wrote {args.web}/: the page, {args.model.name} as model.onnx, scene.json and "
+              f"onnxruntime-web; view it: nerf-view --serve {args.web}")
+        return 0
+    server = site_server(args.serve, args.port)
+    host, port = server.server_address[:2]
+    print(f"serving {args.serve} at http://{host}:{port}/ (Ctrl-C stops)", flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0
 
 
 def _check_path_options(args, parser) -> None:
@@ -297,6 +328,14 @@ def _quiet_onnxruntime() -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.serve and (args.model or args.web):
+        parser.error("--serve SITE_DIR serves a written site: give no model and no --web")
+    if args.serve or args.web:
+        if args.web and args.model is None:
+            parser.error("--web needs the model: nerf-view MODEL.onnx --web SITE_DIR")
+        return _web(args)
+    if args.model is None:
+        parser.error("the model is required (nerf-view MODEL.onnx ...)")
     _check(args, parser)
     poses = None
     if args.poses:
