@@ -182,6 +182,62 @@ def test_a_screenshot_shows_the_scene(browser, sites, tmp_path):
     page.close()
 
 
+def test_a_link_to_the_view_opens_the_same_view_and_a_drag_moves_it(browser, sites):
+    _, _, url = sites
+    page, errors = open_page(browser, f"{url}/course/")
+    start = np.asarray(page.evaluate("nerfViewer.pose()"))
+    moved = page.evaluate("nerfViewer.drag(40, -25)")
+    assert moved["scale"] >= 4 and moved["width"] < 24, moved  # the reduced moving frame
+    turned = np.asarray(page.evaluate("nerfViewer.pose()"))
+    assert np.abs(turned - start).max() > 0.1
+    page.click("#link")
+    page.wait_for_function("location.hash.startsWith('#pose=')")
+    link = page.evaluate("location.href")
+    other, more_errors = open_page(browser, link)
+    np.testing.assert_allclose(np.asarray(other.evaluate("nerfViewer.pose()")), turned,
+                               atol=1e-5)  # the link holds 7 significant digits
+    box = page.locator("#view").bounding_box()  # the mouse, as a person drags
+    page.mouse.move(box["x"] + 10, box["y"] + 10)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 60, box["y"] + 10, steps=5)
+    page.mouse.up()
+    dragged = np.asarray(page.evaluate("nerfViewer.pose()"))
+    assert np.abs(dragged - turned).max() > 0.05
+    assert not errors and not more_errors, errors + more_errors
+    page.close()
+    other.close()
+
+
+def test_without_cross_origin_isolation_the_page_still_renders(browser, sites):
+    """Any static host: no COOP/COEP headers, so one WASM thread; the same frame."""
+    import functools
+    import http.server
+
+    from viewer.site import SiteServer
+
+    _, root, url = sites
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(root))
+    handler.log_message = lambda *args: None
+    server = SiteServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        camera = {"pose": np.eye(4).tolist(), "intrinsics": [[20, 0, 6], [0, 20, 6], [0, 0, 1]],
+                  "width": 12, "height": 12}
+        plain, errors = open_page(browser, f"http://127.0.0.1:{server.server_address[1]}/course/")
+        isolated, _ = open_page(browser, f"{url}/course/")
+        assert plain.evaluate("self.crossOriginIsolated") is False
+        assert isolated.evaluate("self.crossOriginIsolated") is True
+        camera["pose"] = isolated.evaluate("nerfViewer.pose()")
+        a, b = (np.asarray(p.evaluate(RENDER, camera)["rgba"]) for p in (plain, isolated))
+        np.testing.assert_array_equal(a, b)
+        assert not errors, errors
+        plain.close()
+        isolated.close()
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
 def test_opened_as_a_file_it_names_the_command_to_run(browser, sites):
     _, root, _ = sites
     page = browser.new_page()

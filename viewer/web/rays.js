@@ -72,6 +72,7 @@ export class OccupancyGrid {
     const text = atob(entry.bits);
     this.bits = new Uint8Array(text.length);
     for (let i = 0; i < text.length; i++) this.bits[i] = text.charCodeAt(i);
+    this.half = f(0.5 * this.G);
     let set = 0;
     for (let i = 0; i < this.G ** 3; i++) set += this.cell(i);
     this.fraction = set / this.G ** 3;
@@ -81,20 +82,21 @@ export class OccupancyGrid {
     return (this.bits[flat >> 3] >> (7 - (flat & 7))) & 1;  // np.packbits: big-endian bits
   }
 
-  // occupied(x, y, z) of float32 coordinates (OccupancyGrid.occupied_columns' arithmetic)
+  // occupied(x, y, z) of float32 coordinates (OccupancyGrid.occupied_columns' arithmetic);
+  // unrolled, no arrays: it runs once per candidate sample
   occupied(x, y, z) {
-    const G = this.G;
-    const half = f(0.5 * G);
-    let flat = 0;
-    const p = [x, y, z];
-    for (let a = 0; a < 3; a++) {
-      const u = f(f(p[a] - this.center[a]) / this.radius[a]);
-      if (!(Math.abs(u) <= 1.0)) return false;
-      let cell = Math.trunc(f(f(u + 1.0) * half));
-      cell = Math.min(Math.max(cell, 0), G - 1);
-      flat = flat * G + cell;
-    }
-    return this.cell(flat) === 1;
+    const G = this.G, c = this.center, r = this.radius, half = this.half;
+    let u = f(f(x - c[0]) / r[0]);
+    if (!(Math.abs(u) <= 1.0)) return false;
+    const i = Math.min(Math.max(Math.trunc(f(f(u + 1.0) * half)), 0), G - 1);
+    u = f(f(y - c[1]) / r[1]);
+    if (!(Math.abs(u) <= 1.0)) return false;
+    const j = Math.min(Math.max(Math.trunc(f(f(u + 1.0) * half)), 0), G - 1);
+    u = f(f(z - c[2]) / r[2]);
+    if (!(Math.abs(u) <= 1.0)) return false;
+    const k = Math.min(Math.max(Math.trunc(f(f(u + 1.0) * half)), 0), G - 1);
+    const flat = (i * G + j) * G + k;
+    return ((this.bits[flat >> 3] >> (7 - (flat & 7))) & 1) === 1;
   }
 }
 

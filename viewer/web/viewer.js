@@ -11,6 +11,7 @@ import { OccupancyGrid, cameraRays, chunkSamples, poseFromDataFrame, poseToDataF
 const CHUNK = 65536;        // samples per onnxruntime call
 const REDUCED = 4;          // the moving frame is 1/REDUCED of the size each way
 const STILL_MS = 150;       // refine once the camera has been still this long
+const MOVING_BUDGET_MS = 100;  // the moving frame aims at this
 
 const status = document.getElementById("status");
 const hud = document.getElementById("hud");
@@ -67,28 +68,39 @@ class Viewer {
     compositor.begin(width, height, this.depths);
     const rows = Math.max(1, Math.min(compositor.rowsPerBand(width), Math.floor(4 * CHUNK / (N * width)) || 1));
     let evaluated = 0;
+    const times = { samples: 0, inference: 0, composite: 0 };
+    let clock = performance.now();
+    const lap = (stage) => { const now = performance.now(); times[stage] += now - clock; clock = now; };
     for (let row = 0; row < height; row += rows) {
       const count = Math.min(rows, height - row);
       const samples = chunkSamples(rays, row * width, count * width, this.depths, this.grid);
-      const band = new Float32Array(count * width * N * 4);
+      lap("samples");
+      const size = count * width * N * 4;
+      if (!this.band || this.band.length < size) this.band = new Float32Array(size);
+      const band = this.band.subarray(0, size);
+      band.fill(0);  // skipped samples: σ = 0 adds exactly nothing
       for (let s = 0; s < samples.count; s += CHUNK) {
         const k = Math.min(CHUNK, samples.count - s);
         const outputs = await this.session.run({
           points: new ort.Tensor("float32", samples.points.subarray(3 * s, 3 * (s + k)), [k, 3]),
           directions: new ort.Tensor("float32", samples.dirs.subarray(3 * s, 3 * (s + k)), [k, 3]),
         });
+        lap("inference");
         const rgb = outputs.rgb.data, sigma = outputs.sigma.data;
         for (let j = 0; j < k; j++) {
           const o = 4 * samples.slot[s + j];
           band[o] = rgb[3 * j]; band[o + 1] = rgb[3 * j + 1]; band[o + 2] = rgb[3 * j + 2];
           band[o + 3] = sigma[j];
         }
+        lap("samples");
         if (generation !== this.generation) return null;
       }
       evaluated += samples.count;
       compositor.band(row, count, band);
+      lap("composite");
       if (generation !== this.generation) return null;
     }
+    this.times = times;
     return evaluated / (width * height);
   }
 
@@ -110,7 +122,7 @@ class Viewer {
       }
       rgba[4 * p + 3] = 255;
     }
-    return { width, height, rgba, samplesPerRay: perRay };
+    return { width, height, rgba, samplesPerRay: perRay, times: this.times };
   }
 }
 
@@ -157,6 +169,7 @@ async function main() {
     + `scene model ${scene.scene_model.kind}${viewer.grid ? ", occupancy skipping" : ""}`);
 
   let moved = true, stillSince = performance.now(), refined = false, busy = false;
+  let msPerPixel = null;  // the last frame's cost: the moving frame's scale follows it
   const show = async (scaleDown) => {
     busy = true;
     const width = Math.max(1, Math.round(canvas.width / scaleDown));
@@ -164,21 +177,36 @@ async function main() {
     const start = performance.now();
     const perRay = await viewer.renderFrame(viewer.camera.pose(), viewer.viewIntrinsics(height, width), width, height);
     busy = false;
-    if (perRay === null) return false;
+    if (perRay === null) return null;
     viewer.compositor.show(scene.background);
-    hud.textContent = `${(performance.now() - start).toFixed(0)} ms · ${perRay.toFixed(1)} samples/ray · `
-      + `scale 1/${scaleDown}`;
-    return true;
+    const ms = performance.now() - start;
+    msPerPixel = ms / (width * height);
+    hud.textContent = `${ms.toFixed(0)} ms · ${perRay.toFixed(1)} samples/ray · scale 1/${scaleDown}`;
+    return { ms, scale: scaleDown, width, height, samplesPerRay: perRay };
+  };
+  // At least 1/REDUCED each way, less where the last frames say 1/REDUCED would miss the budget.
+  const movingScale = () => {
+    if (msPerPixel === null) return REDUCED;
+    const needed = Math.sqrt((msPerPixel * canvas.width * canvas.height) / MOVING_BUDGET_MS);
+    return Math.max(REDUCED, Math.ceil(needed));
   };
   const changed = () => { moved = true; stillSince = performance.now(); refined = false; viewer.generation++; };
   const tick = async () => {
     if (!busy) {
-      if (moved) { moved = false; await show(REDUCED); }
-      else if (!refined && performance.now() - stillSince > STILL_MS) { refined = await show(1); }
+      if (moved) { moved = false; await show(movingScale()); }
+      else if (!refined && performance.now() - stillSince > STILL_MS) { refined = (await show(1)) !== null; }
     }
     requestAnimationFrame(tick);
   };
   requestAnimationFrame(tick);
+  // For tests and benchmarks: the canvas size, and one drag with the moving frame it shows.
+  viewer.resize = (width, height) => { canvas.width = width; canvas.height = height; changed(); };
+  viewer.drag = async (dx, dy) => {
+    viewer.camera.rotate(dx, dy);
+    changed();
+    moved = false;
+    return show(movingScale());
+  };
 
   let drag = null;
   canvas.addEventListener("pointerdown", (e) => { drag = { x: e.clientX, y: e.clientY, pan: e.button === 2 || e.shiftKey }; canvas.setPointerCapture(e.pointerId); });
@@ -215,4 +243,8 @@ const ready = main();
 window.nerfViewer = {
   ready: ready.then(() => true),
   render: async (camera) => (await ready).render(camera),
+  resize: async (width, height) => (await ready).resize(width, height),
+  // the window's camera now: 4×4 camera-to-world in the data's frame (as `pose` above)
+  pose: async () => { const v = await ready; return poseToDataFrame(v.camera.pose(), v.scene.data_from_world); },
+  drag: async (dx, dy) => (await ready).drag(dx, dy),
 };
