@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 
 from train.checkpoint import load_checkpoint
-from train.cli import build_parser
+from train.cli import build_parser, main
 from train.presets import PRESETS
 
 
@@ -50,13 +50,12 @@ def test_cli_scene_outputs_and_render(tmp_path):
      "--background-opacity"),
     (["scene", "procedural", "--preset", "fast", "--tv-weight", "-0.1"], "--tv-weight"),
 ])
-def test_cli_bad_input(tmp_path, args, message):
-    proc = subprocess.run([sys.executable, "-m", "train", *args, "--out", str(tmp_path / "o")]
-                          if args[0] == "scene" else [sys.executable, "-m", "train", *args],
-                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], proc.stderr
+def test_cli_bad_input(tmp_path, args, message, capsys, battery, monkeypatch):
+    # in-process (a subprocess per case cost ~5 s of torch import each); the battery in
+    # test_bad_input.py runs whole commands in subprocesses too
+    monkeypatch.chdir(tmp_path)
+    argv = [*args, "--out", str(tmp_path / "o")] if args[0] == "scene" else args
+    battery.refused(capsys, lambda: main(argv), message)
     assert not (tmp_path / "o").exists()
 
 

@@ -8,6 +8,7 @@ import torch
 from PIL import Image
 
 from train.checkpoint import build_model, load_checkpoint
+from train.cli import main
 from train.fit_image import ImageFitConfig, fit_image, pixel_coordinates
 
 
@@ -101,7 +102,7 @@ def test_cli_compare_writes_figure(tmp_path):
     ("good", ["good.png", "--iterations", "0"], "--iterations"),
     ("good", ["good.png", "--iterations", "-5"], "--iterations"),
 ])
-def test_cli_bad_input(tmp_path, setup, args, message):
+def test_cli_bad_input(tmp_path, setup, args, message, capsys, battery):
     if setup == "text":
         (tmp_path / "bad.png").write_text("hello")
     elif setup == "truncated":
@@ -112,10 +113,8 @@ def test_cli_bad_input(tmp_path, setup, args, message):
     elif setup == "good":
         _write_png(tmp_path / "good.png")
     out = tmp_path / "out"
-    proc = _cli("image", *[tmp_path / a if a.endswith(".png") else a for a in args],
-                "--out", out, "--iterations" if "--iterations" not in args else "--seed", "5")
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], proc.stderr
-    assert "Traceback" not in proc.stderr
+    argv = ["image", *[str(tmp_path / a) if a.endswith(".png") else a for a in args],
+            "--out", str(out), "--iterations" if "--iterations" not in args else "--seed", "5"]
+    # in-process (a subprocess per case cost ~5 s of torch import each)
+    battery.refused(capsys, lambda: main(argv), message)
     assert not out.exists(), "no output on bad input"

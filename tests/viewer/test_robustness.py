@@ -70,8 +70,10 @@ def test_resize_to_one_pixel_and_to_3840x2160(analytic_models, xvfb_4k, tmp_path
         {"wait": "idle"}, {"resize": [1, 1]}, {"wait": "idle"}, {"screenshot": str(tiny)},
         {"resize": [3840, 2160]}, {"wait": "idle"}, {"screenshot": str(big)},
         {"resize": [160, 120]}, {"wait": "idle"}, {"screenshot": str(back)}])
+    # 2 samples a ray: the window's sizes are what is tested, and a 4K frame of 32 samples
+    # cost this test a minute
     result = run_viewer([analytic_models["scene"], "--script", script, "--width", 160,
-                         "--height", 120], xvfb_4k)
+                         "--height", 120, "--samples", 2], xvfb_4k)
     assert_clean_exit(result)
     assert _picture(tiny).shape == (1, 1, 3)
     assert _picture(big).shape == (2160, 3840, 3) and _not_blank(_picture(big))
