@@ -23,11 +23,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from playwright.sync_api import sync_playwright
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.common import machine, show_defaults, table  # noqa: E402
+from export.format.conventions import pose_to_data_frame, to_file_intrinsics  # noqa: E402
 from export.format.runtime import open_model  # noqa: E402
 from viewer.headless import HeadlessRenderer  # noqa: E402
 from viewer.pipeline import view_intrinsics  # noqa: E402
@@ -53,8 +55,6 @@ def plain_server(site: Path) -> SiteServer:
 
 def file_camera(metadata: dict, size: int):
     """The first training camera as the page's API takes it (data frame, file K), size²."""
-    from export.format.conventions import pose_to_data_frame, to_file_intrinsics
-
     K = view_intrinsics(metadata["intrinsics"], (metadata["height"], metadata["width"]),
                         (size, size))
     pose = pose_to_data_frame(np.asarray(metadata["poses"][0]), metadata["data_from_world"])
@@ -62,8 +62,6 @@ def file_camera(metadata: dict, size: int):
 
 
 def main() -> int:
-    from playwright.sync_api import sync_playwright
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, action="append", help="model.onnx (repeatable)")
     p.add_argument("--sizes", default="200,400", help="frame sides, comma-separated")

@@ -28,6 +28,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import imageio_ffmpeg
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
@@ -124,8 +125,6 @@ def laplacian_variance(gray: np.ndarray) -> float:
 
 def extract_frames(video: Path, out: Path, fps: float, quiet: bool = False) -> PreparedImages:
     """Frames of `video` at `fps`: the sharpest of each 1/fps slot, written as JPEG."""
-    import imageio_ffmpeg  # the plain install has it (videos); imported here only for videos
-
     try:
         reader = imageio_ffmpeg.read_frames(str(video))
         meta = next(reader)

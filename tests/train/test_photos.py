@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import imageio_ffmpeg
 import numpy as np
 import pytest
 from PIL import Image, ImageFilter
@@ -120,8 +121,6 @@ def test_mixed_sizes_are_fine_with_a_camera_per_image(tmp_path):
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: float) -> Path:
-    import imageio_ffmpeg
-
     height, width = frames[0].shape[:2]
     writer = imageio_ffmpeg.write_frames(str(path), (width, height), fps=fps, quality=9,
                                          macro_block_size=1, output_params=["-g", "1"])

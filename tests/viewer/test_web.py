@@ -5,6 +5,8 @@ input. Skips with the reason where Chromium, playwright or onnxruntime-web is mi
 
 from __future__ import annotations
 
+import functools
+import http.server
 import shutil
 import threading
 from pathlib import Path
@@ -12,20 +14,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from export.format.conventions import pose_to_data_frame, to_file_intrinsics
 from export.format.runtime import open_model
+from export.format.scene_model import forward_scene_model
 from export.onnx_export import export_checkpoint
 from train.checkpoint import save_checkpoint
 from train.fast import FastConfig, FastField
 from train.models import NerfConfig, NerfMLP
 from train.procedural import procedural_intrinsics, procedural_poses
 from train.scene_model import warped_box
-from export.format.scene_model import forward_scene_model
 from viewer import cli
 from viewer.headless import HeadlessRenderer
 from viewer.pipeline import to_uint8
-from viewer.site import RUNTIME, site_server, write_site
+from viewer.site import RUNTIME, SiteServer, site_server, write_site
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 playwright = pytest.importorskip("playwright.sync_api",
@@ -173,8 +176,6 @@ def test_a_screenshot_shows_the_scene(browser, sites, tmp_path):
                            timeout=30_000)
     shot = tmp_path / "page.png"
     page.locator("#view").screenshot(path=str(shot))
-    from PIL import Image
-
     pixels = np.asarray(Image.open(shot).convert("RGB"), np.float32)
     assert pixels.shape[0] >= 24 and pixels.std() > 5, pixels.std()  # the scene, not a flat fill
     assert "samples/ray" in page.inner_text("#hud") and not errors, errors
@@ -210,11 +211,6 @@ def test_a_link_to_the_view_opens_the_same_view_and_a_drag_moves_it(browser, sit
 
 def test_without_cross_origin_isolation_the_page_still_renders(browser, sites):
     """Any static host: no COOP/COEP headers, so one WASM thread; the same frame."""
-    import functools
-    import http.server
-
-    from viewer.site import SiteServer
-
     _, root, url = sites
     handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(root))
     handler.log_message = lambda *args: None
