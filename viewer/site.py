@@ -86,8 +86,9 @@ def write_site(model: str | Path, site: str | Path, overwrite: bool = False) -> 
                         f"up to {MAX_IR_VERSION} (re-export it with this project's nerf-export)")
     size = model.stat().st_size
     if size > MAX_MODEL_BYTES:
-        raise UserError(f"{model}: {size / 2**30:.1f} GiB is more than a browser tab holds "
-                        f"(the page keeps the model twice; at most {MAX_MODEL_BYTES >> 30} GiB)")
+        raise UserError(f"{model}: {size / 2**20:.1f} MiB is more than a browser tab holds "
+                        f"(the page keeps the model twice; at most {MAX_MODEL_BYTES / 2**20:.0f} "
+                        "MiB)")
     if site.exists() and (not site.is_dir() or any(site.iterdir())) and not overwrite:
         raise UserError(f"{site}: exists and is not empty (--overwrite replaces the site's files)")
     runtime = runtime_files()

@@ -7,14 +7,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from tests import in_process
 from train.checkpoint import load_checkpoint
 from train.cli import build_parser, main
 from train.presets import PRESETS
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "train", *map(str, args)],
-                          capture_output=True, text=True, timeout=300)
+    """nerf-train ARGS, in-process (tests/in_process.py)."""
+    return in_process.run(main, *args)
 
 
 def test_cli_scene_outputs_and_render(tmp_path):

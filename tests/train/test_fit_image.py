@@ -7,6 +7,7 @@ import pytest
 import torch
 from PIL import Image
 
+from tests import in_process
 from train.checkpoint import build_model, load_checkpoint
 from train.cli import main
 from train.fit_image import ImageFitConfig, fit_image, pixel_coordinates
@@ -61,8 +62,8 @@ def _write_png(path, H=12, W=16):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "train", *map(str, args)],
-                          capture_output=True, text=True, timeout=120)
+    """nerf-train ARGS, in-process (tests/in_process.py)."""
+    return in_process.run(main, *args)
 
 
 def test_cli_writes_complete_outputs(tmp_path):

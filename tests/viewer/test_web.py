@@ -266,3 +266,27 @@ def test_bad_input_is_one_line_and_writes_nothing(sites, tmp_path, capsys, batte
                     "not a site written by")
     battery.refused(capsys, lambda: cli.main(["--web", str(tmp_path / "s")]), "--web needs")
     assert cli.main([str(models["course"]), "--web", str(root / "course"), "--overwrite"]) == 0
+
+
+def test_a_model_that_fails_to_load_says_why_on_the_page(browser, sites, tmp_path):
+    _, root, url = sites
+    broken = root / "broken"
+    shutil.copytree(root / "course", broken)
+    (broken / "model.onnx").write_bytes(b"\x08\x07 not an onnx graph")
+    page = browser.new_page()
+    page.goto(f"{url}/broken/")
+    page.wait_for_function("document.getElementById('status').className === 'error'",
+                           timeout=20_000)
+    assert "session" in page.inner_text("#status").lower() or \
+        "model" in page.inner_text("#status").lower(), page.inner_text("#status")
+    page.close()
+
+
+def test_a_model_too_large_for_a_tab_is_refused_up_front(sites, tmp_path, capsys, battery,
+                                                        monkeypatch):
+    models, _, _ = sites
+    monkeypatch.setattr("viewer.site.MAX_MODEL_BYTES", 1000)
+    battery.refused(capsys, lambda: cli.main([str(models["course"]), "--web",
+                                              str(tmp_path / "s")]),
+                    "course.onnx", "more than a browser tab holds")
+    assert not (tmp_path / "s").exists()
