@@ -96,7 +96,9 @@ def write_site(model: str | Path, site: str | Path, overwrite: bool = False) -> 
         for name in PAGE_FILES:
             shutil.copyfile(WEB / name, tmp / name)
         shutil.copyfile(model, tmp / "model.onnx")
-        (tmp / "scene.json").write_text(json.dumps(scene_document(metadata, model.stem)) + "\n")
+        # runs/fern/model.onnx is "fern" on the page
+        name = model.parent.resolve().name if model.stem == "model" else model.stem
+        (tmp / "scene.json").write_text(json.dumps(scene_document(metadata, name)) + "\n")
         for path in runtime:
             shutil.copyfile(path, tmp / path.name)
     return site

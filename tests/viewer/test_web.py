@@ -178,6 +178,16 @@ def test_a_screenshot_shows_the_scene(browser, sites, tmp_path):
     page.locator("#view").screenshot(path=str(shot))
     pixels = np.asarray(Image.open(shot).convert("RGB"), np.float32)
     assert pixels.shape[0] >= 24 and pixels.std() > 5, pixels.std()  # the scene, not a flat fill
+    # what the canvas shows is the frame of its camera, the right way up: the screenshot,
+    # averaged back to the model's 24×24 pixels, against the API's frame of the same camera
+    scene = page.evaluate("fetch('scene.json').then((r) => r.json())")
+    K = to_file_intrinsics(np.asarray(scene["intrinsics"]))
+    frame = page.evaluate(RENDER, {"pose": page.evaluate("nerfViewer.pose()"),
+                                   "intrinsics": K.tolist(), "width": 24, "height": 24})
+    expected = np.asarray(frame["rgba"], np.float32).reshape(24, 24, 4)[..., :3]
+    shown = np.asarray(Image.open(shot).convert("RGB").resize((24, 24), Image.BOX), np.float32)
+    assert np.abs(shown - expected).mean() < 6, np.abs(shown - expected).mean()  # 8-bit levels
+    assert np.abs(shown[::-1] - expected).mean() > np.abs(shown - expected).mean() + 5
     assert "samples/ray" in page.inner_text("#hud") and not errors, errors
     page.screenshot(path=str(tmp_path / "whole.png"))
     page.close()
