@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     web.add_argument("--serve", type=Path, metavar="SITE_DIR",
                      help="serve a --web site on localhost (COOP/COEP headers: WASM threads)")
     web.add_argument("--port", type=int_at_least(0), default=8000,
-                     help="--serve: the port (0: any free one)")
+                     help="--serve: the port (0: any free one; default: 8000)")
     return p
 
 
