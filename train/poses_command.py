@@ -8,6 +8,7 @@ is in `train.photos` (inputs), `train.sfm` (COLMAP through pycolmap, the checks)
 from __future__ import annotations
 
 import dataclasses
+import math
 import shutil
 import time
 from pathlib import Path
@@ -16,6 +17,9 @@ from export.format.cli import non_negative_int, positive_float, positive_int
 from export.format.errors import UserError, atomic_folder, check_folder_writable
 from train.photos import extract_frames, is_video, list_photos, prepare_photos
 from train.sfm_options import CAMERA_MODELS, MATCHERS, SfmOptions
+
+TRAINING_SIDE = 500
+"""The longer side (px) the `next:` hint's --downscale aims at: LLFF's images_8 is 504 px."""
 
 
 def add_poses_parser(sub, command) -> None:
@@ -107,7 +111,10 @@ def _report(summary: dict, result, prepared, out: Path, seconds: float) -> None:
     undistorted = " (undistorted)" if summary["undistorted"] else ""
     print(f"wrote {out}/: images/{undistorted}, sparse/0, transforms.json, points3D.ply, "
           "colmap/, poses.json")
-    print(f"next: nerf-train scene {out} --out runs/{out.name}")
+    side = max(max(size) for size in prepared.sizes)
+    factor = 2 ** round(math.log2(side / TRAINING_SIDE)) if side > 1.5 * TRAINING_SIDE else 1
+    downscale = f" --downscale {factor}" if factor > 1 else ""  # ~500 px views train in minutes
+    print(f"next: nerf-train scene {out}{downscale} --out runs/{out.name}")
 
 
 def _pixels(focals: list[float]) -> str:

@@ -13,12 +13,14 @@ from PIL import Image
 from export.format.conventions import GL_TO_CV, pose_to_data_frame
 from train.cli import main
 from train.data import load_scene
+from train.photos import PreparedImages
+from train.poses_command import _report
 from train.room import FORWARD_TARGET, look_at, render_room, room_capture
 
 pytest.importorskip("pycolmap", reason="pycolmap is not installed (the [train] extra)")
 
 from tests.train.test_photos import noise_image, write_video  # noqa: E402
-from train.sfm import align_cameras  # noqa: E402
+from train.sfm import SfmResult, align_cameras  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -139,3 +141,14 @@ def test_help_shows_the_defaults(capsys):
         assert words in text, words
 
 
+
+
+@pytest.mark.parametrize("side, hint", [(240, ""), (1008, " --downscale 2"), (4032, " --downscale 8")])
+def test_the_next_step_hint_downscales_large_photos(capsys, tmp_path, side, hint):
+    summary = {"registered": 3, "images": 3, "mean_reprojection_px": 0.5, "points": 10,
+               "dropped": {}, "undistorted": False}
+    result = SfmResult(None, {}, seconds={"map": 1.0}, focal_priors=[(100.0, True)])
+    prepared = PreparedImages(["a", "b", "c"], [(side, side * 3 // 4)] * 3, [], [])
+    _report(summary, result, prepared, tmp_path / "data", 1.0)
+    assert f"next: nerf-train scene {tmp_path / 'data'}{hint} --out runs/data" in \
+        capsys.readouterr().out
