@@ -103,7 +103,8 @@ def prepare_photos(photos: list[Path], out: Path, one_size: bool = True,
                     exif[ORIENTATION_TAG] = 1
                     _save(upright, out / photo.name, exif)
                     rotated.append(photo.name)
-        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
+        except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError,
+                ValueError) as error:
             raise UserError(f"{photo}: not a readable image ({_reason(error)})") from None
         if one_size and sizes and size != sizes[0]:
             raise UserError(f"{photo}: {size[0]}×{size[1]}, but {photos[0].name} is "
@@ -135,31 +136,43 @@ def extract_frames(video: Path, out: Path, fps: float, quiet: bool = False) -> P
     duration = float(meta.get("duration") or 0)
     if fps > rate:
         raise UserError(f"--fps {fps:g}: {video} has {rate:g} frames a second; ask for at most that")
-    slots: dict[int, tuple[float, np.ndarray]] = {}
+    stem = "_".join(video.stem.split()) or "frame"  # no spaces: COLMAP's pair lists split on them
+    sharpness: dict[int, float] = {}  # slot -> its best frame's; the frame itself is on disk
+    best = None  # (slot, sharpness, rgb) of the slot being read: one frame held at a time
     total = int(duration * rate) or None
+
+    def flush():
+        slot, sharp, rgb = best
+        _save(Image.fromarray(rgb), out / f"{stem}_{slot + 1:05d}.jpg")
+        sharpness[slot] = sharp
+
     try:
         for index, frame in enumerate(progress_bar(reader, desc="frames", unit="frame",
                                                    total=total, disable=quiet, leave=False)):
             rgb = np.frombuffer(frame, np.uint8).reshape(height, width, 3)
             sharp = laplacian_variance(rgb.mean(axis=2))
             slot = int(index / rate * fps)
-            if slot not in slots or sharp > slots[slot][0]:
-                slots[slot] = (sharp, rgb.copy())
+            if best is not None and slot != best[0]:
+                flush()
+                best = None
+            if best is None or sharp > best[1]:
+                best = (slot, sharp, rgb.copy())
+        if best is not None:
+            flush()
     except (OSError, RuntimeError) as error:
         raise UserError(f"{video}: ffmpeg stopped decoding it ({_reason(error)})") from None
     finally:
         reader.close()
-    if not slots:
+    if not sharpness:
         raise UserError(f"{video}: no frames decoded")
-    median = float(np.median([sharp for sharp, _ in slots.values()]))
+    median = float(np.median(list(sharpness.values())))
     names, dropped = [], []
-    for slot in sorted(slots):
-        sharp, rgb = slots[slot]
-        name = f"{video.stem}_{slot + 1:05d}.jpg"
-        if sharp < BLUR_FRACTION * median:
-            dropped.append(f"{name} (blurred: sharpness {sharp / median:.2f} of the median)")
+    for slot in sorted(sharpness):
+        name = f"{stem}_{slot + 1:05d}.jpg"
+        if sharpness[slot] < BLUR_FRACTION * median:
+            dropped.append(f"{name} (blurred: sharpness {sharpness[slot] / median:.2f} of the median)")
+            (out / name).unlink()
             continue
-        _save(Image.fromarray(rgb), out / name)
         names.append(name)
     if len(names) < MIN_IMAGES:
         raise UserError(f"{video}: {len(names)} sharp frame(s) at --fps {fps:g}; structure-"

@@ -323,6 +323,26 @@ def _match(database: Path, pairs: list[tuple[str, str]], work: Path, options: Sf
     matching.num_threads = options.threads
     matching.guided_matching = guided
     verification = pycolmap.TwoViewGeometryOptions()
+    if any(any(c.isspace() for c in name) for pair in pairs for name in pair):
+        # COLMAP's pairs file splits its lines on spaces: such names go through its own
+        # pair generators in one call (the bar moves once)
+        with progress_bar(total=len(pairs), desc=desc, unit="pair", disable=options.quiet,
+                          leave=False) as bar:
+            sequential = len(pairs) < len(set(sum(pairs, ()))) * (len(set(sum(pairs, ()))) - 1) // 2
+            if sequential and not guided:
+                pairing = pycolmap.SequentialPairingOptions()
+                pairing.overlap = SEQUENTIAL_OVERLAP
+                pairing.quadratic_overlap = False
+                pycolmap.match_sequential(str(database), matching_options=matching,
+                                          pairing_options=pairing,
+                                          verification_options=verification,
+                                          device=pycolmap.Device.cpu)
+            else:
+                pycolmap.match_exhaustive(str(database), matching_options=matching,
+                                          verification_options=verification,
+                                          device=pycolmap.Device.cpu)
+            bar.update(len(pairs))
+        return
     pairs_file = work / "pairs.txt"
     with progress_bar(total=len(pairs), desc=desc, unit="pair", disable=options.quiet,
                       leave=False) as bar:

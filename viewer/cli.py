@@ -162,9 +162,17 @@ def build_parser() -> argparse.ArgumentParser:
                      help="--web: replace the files of an existing site")
     web.add_argument("--serve", type=Path, metavar="SITE_DIR",
                      help="serve a --web site on localhost (COOP/COEP headers: WASM threads)")
-    web.add_argument("--port", type=int_at_least(0), default=8000,
+    web.add_argument("--port", type=port_number, default=8000,
                      help="--serve: the port (0: any free one; default: 8000)")
     return p
+
+
+def port_number(text: str) -> int:
+    """A TCP port, 0 (any free one) to 65535."""
+    port = int_at_least(0)(text)
+    if port > 65535:
+        raise argparse.ArgumentTypeError(f"must be at most 65535, got {port}")
+    return port
 
 
 def _web(args) -> int:

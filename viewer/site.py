@@ -80,15 +80,15 @@ def write_site(model: str | Path, site: str | Path, overwrite: bool = False) -> 
     metadata = read_metadata(model)
     if metadata["kind"] == IMAGE_KIND:
         raise UserError(f"{model}: an image model; the web viewer shows scenes")
-    ir_version = onnx.load(str(model), load_external_data=False).ir_version
-    if ir_version > MAX_IR_VERSION:
-        raise UserError(f"{model}: ONNX IR version {ir_version}; the pinned onnxruntime-web reads "
-                        f"up to {MAX_IR_VERSION} (re-export it with this project's nerf-export)")
-    size = model.stat().st_size
+    size = model.stat().st_size  # before parsing it: protobuf refuses files over 2 GiB
     if size > MAX_MODEL_BYTES:
         raise UserError(f"{model}: {size / 2**20:.1f} MiB is more than a browser tab holds "
                         f"(the page keeps the model twice; at most {MAX_MODEL_BYTES / 2**20:.0f} "
                         "MiB)")
+    ir_version = onnx.load(str(model), load_external_data=False).ir_version
+    if ir_version > MAX_IR_VERSION:
+        raise UserError(f"{model}: ONNX IR version {ir_version}; the pinned onnxruntime-web reads "
+                        f"up to {MAX_IR_VERSION} (re-export it with this project's nerf-export)")
     if site.exists() and (not site.is_dir() or any(site.iterdir())) and not overwrite:
         raise UserError(f"{site}: exists and is not empty (--overwrite replaces the site's files)")
     runtime = runtime_files()

@@ -139,11 +139,13 @@ def test_video_frames_keep_the_sharpest_of_each_slot(tmp_path):
         if i == 5:
             frame = np.asarray(Image.fromarray(frame).filter(ImageFilter.BoxBlur(6)))
         frames.append(frame)
-    video = write_video(tmp_path / "walk.mp4", frames, fps=10)
+    video = write_video(tmp_path / "my walk.mp4", frames, fps=10)
     out = tmp_path / "frames"
     out.mkdir()
     prepared = extract_frames(video, out, fps=2, quiet=True)
-    assert prepared.names == [f"walk_{i:05d}.jpg" for i in range(1, 5)]
+    # no spaces in frame names (COLMAP's pair lists split on them)
+    assert prepared.names == [f"my_walk_{i:05d}.jpg" for i in range(1, 5)]
+    assert sorted(p.name for p in out.iterdir()) == prepared.names
     sharpness = [laplacian_variance(np.asarray(Image.open(out / n).convert("L")))
                  for n in prepared.names]
     blurred = laplacian_variance(frames[5].mean(axis=2))
@@ -159,6 +161,7 @@ def test_a_video_of_one_blurred_slot_drops_it(tmp_path):
     prepared = extract_frames(write_video(tmp_path / "v.mp4", frames, 10), out, 2, quiet=True)
     assert len(prepared.names) == 3 and "walk" not in "".join(prepared.names)
     assert len(prepared.dropped) == 1 and "v_00002.jpg (blurred" in prepared.dropped[0]
+    assert sorted(p.name for p in out.iterdir()) == prepared.names  # the blurred one removed
 
 
 def test_a_file_that_is_no_video_is_refused(tmp_path):

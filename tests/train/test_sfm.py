@@ -4,6 +4,7 @@ within stated tolerances of its true cameras; the camera checks flag a camera mo
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -147,3 +148,17 @@ def test_a_camera_that_fails_its_check_is_retried_and_one_that_keeps_failing_is_
     image = result.reconstruction.find_image_with_name(names[4])
     assert image is None or not image.has_pose  # out of the model, not only out of the list
     assert result.reconstruction.num_reg_images() == len(names) - 1
+
+
+def test_photo_names_with_spaces_register_too(room, tmp_path):
+    """COLMAP's pair lists split on spaces: such names are matched by its own generators."""
+    root, names, poses, _, _ = room
+    spaced = [f"room view {i}.png" for i in range(len(names))]
+    (tmp_path / "images").mkdir()
+    for old, new in zip(names, spaced):
+        shutil.copyfile(root / "images" / old, tmp_path / "images" / new)
+    result = recover_poses(tmp_path / "images", spaced, tmp_path / "work",
+                           SfmOptions(camera_model="PINHOLE", quiet=True), log=lambda _: None)
+    assert result.registered == sorted(spaced) and not result.dropped
+    errors = align_cameras(recovered_poses(result.reconstruction, spaced), poses)
+    assert np.median(errors.rotation_deg) < 0.5 and errors.centre_fraction.max() < 0.01

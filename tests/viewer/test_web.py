@@ -275,6 +275,8 @@ def test_bad_input_is_one_line_and_writes_nothing(sites, tmp_path, capsys, batte
     battery.refused(capsys, lambda: cli.main(["--serve", str(tmp_path)]),
                     "not a site written by")
     battery.refused(capsys, lambda: cli.main(["--web", str(tmp_path / "s")]), "--web needs")
+    battery.refused(capsys, lambda: cli.main(["--serve", str(root / "course"), "--port",
+                                              "70000"]), "--port", "65535")
     assert cli.main([str(models["course"]), "--web", str(root / "course"), "--overwrite"]) == 0
 
 
@@ -300,3 +302,21 @@ def test_a_model_too_large_for_a_tab_is_refused_up_front(sites, tmp_path, capsys
                                               str(tmp_path / "s")]),
                     "course.onnx", "more than a browser tab holds")
     assert not (tmp_path / "s").exists()
+
+
+def test_renders_asked_at_once_each_get_their_own_frame(browser, sites):
+    """The API's frames while the window refines and while another is asked: one at a time
+    (they share the session and the buffers), none cancelled, each its own camera."""
+    models, _, url = sites
+    model = open_model(models["course"])
+    page, errors = open_page(browser, f"{url}/course/")
+    page.evaluate("nerfViewer.drag(30, 0)")  # the window starts moving and refining
+    asked = [{"pose": pose.tolist(), "intrinsics": K.tolist(), "width": w, "height": h}
+             for pose, K, w, h in cameras(model.metadata)]
+    together = page.evaluate("""async (cameras) => (await Promise.all(cameras.map(
+        (c) => nerfViewer.render(c)))).map((r) => Array.from(r.rgba))""", asked)
+    for camera, rgba in zip(asked, together):
+        alone = page.evaluate(RENDER, camera)["rgba"]
+        np.testing.assert_array_equal(rgba, alone)
+    assert not errors, errors
+    page.close()

@@ -39,7 +39,15 @@ class Viewer {
     this.depths = sampleDepths(scene.n_samples, scene.near, scene.far);
     this.grid = scene.occupancy ? new OccupancyGrid(scene.occupancy) : null;
     this.camera = new OrbitCamera(scene.orbit);
-    this.generation = 0;  // a newer frame cancels the one in flight
+    this.generation = 0;  // a camera change cancels the window's frame in flight
+    this.queue = Promise.resolve();  // one frame at a time: they share the session and buffers
+  }
+
+  // Run task() after every frame queued before it; resolves to what it returns.
+  exclusive(task) {
+    const run = this.queue.then(task);
+    this.queue = run.catch(() => {});
+    return run;
   }
 
   // K [3, 3] (pixel centres at integers) of a view height × width (conventions.view_intrinsics)
@@ -59,9 +67,11 @@ class Viewer {
   }
 
   // Render pose (model frame) with K (internal) into the compositor's frame; resolves to the
-  // samples evaluated per ray, or null when a newer frame cancelled it.
-  async renderFrame(pose, K, width, height) {
-    const generation = ++this.generation;
+  // samples evaluated per ray, or (cancellable) null when the camera changed meanwhile.
+  // Call through exclusive().
+  async renderFrame(pose, K, width, height, cancellable = true) {
+    const generation = this.generation;
+    const cancelled = () => cancellable && generation !== this.generation;
     const rays = warpRays(this.scene.scene_model, ...Object.values(cameraRays(height, width, K, pose)));
     const N = this.depths.length;
     const compositor = this.compositor;
@@ -86,6 +96,7 @@ class Viewer {
           directions: new ort.Tensor("float32", samples.dirs.subarray(3 * s, 3 * (s + k)), [k, 3]),
         });
         lap("inference");
+        if (cancelled()) return null;
         const rgb = outputs.rgb.data, sigma = outputs.sigma.data;
         for (let j = 0; j < k; j++) {
           const o = 4 * samples.slot[s + j];
@@ -93,12 +104,11 @@ class Viewer {
           band[o + 3] = sigma[j];
         }
         lap("samples");
-        if (generation !== this.generation) return null;
       }
       evaluated += samples.count;
       compositor.band(row, count, band);
       lap("composite");
-      if (generation !== this.generation) return null;
+      if (cancelled()) return null;
     }
     this.times = times;
     return evaluated / (width * height);
@@ -109,9 +119,10 @@ class Viewer {
     const K = intrinsics.map((row) => row.slice());
     K[0][2] -= 0.5; K[1][2] -= 0.5;
     const modelPose = poseFromDataFrame(pose, this.scene.data_from_world);
-    let perRay = null;
-    while (perRay === null) perRay = await this.renderFrame(modelPose, K, width, height);
-    const frame = this.compositor.read();
+    const [perRay, frame] = await this.exclusive(async () => {
+      const evaluated = await this.renderFrame(modelPose, K, width, height, false);
+      return [evaluated, this.compositor.read()];
+    });
     const bg = this.scene.background;
     const rgba = new Uint8ClampedArray(width * height * 4);
     for (let p = 0; p < width * height; p++) {
@@ -142,6 +153,7 @@ function fromPose(viewer, pose) {
   const centre = [pose[0][3], pose[1][3], pose[2][3]];
   const offset = centre.map((v, i) => v - o.target[i]);
   const radius = Math.hypot(...offset);
+  if (!(radius > 1e-12)) return viewer.camera;  // a link at the orbit's target: keep the default
   const probe = new OrbitCamera({ ...o, radius, azimuth: 0, elevation: 0 });
   const d = offset.map((v) => v / radius);
   const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
@@ -175,10 +187,14 @@ async function main() {
     const width = Math.max(1, Math.round(canvas.width / scaleDown));
     const height = Math.max(1, Math.round(canvas.height / scaleDown));
     const start = performance.now();
-    const perRay = await viewer.renderFrame(viewer.camera.pose(), viewer.viewIntrinsics(height, width), width, height);
+    const perRay = await viewer.exclusive(async () => {
+      const evaluated = await viewer.renderFrame(viewer.camera.pose(),
+        viewer.viewIntrinsics(height, width), width, height);
+      if (evaluated !== null) viewer.compositor.show(scene.background);
+      return evaluated;
+    });
     busy = false;
     if (perRay === null) return null;
-    viewer.compositor.show(scene.background);
     const ms = performance.now() - start;
     msPerPixel = ms / (width * height);
     hud.textContent = `${ms.toFixed(0)} ms · ${perRay.toFixed(1)} samples/ray · scale 1/${scaleDown}`;
@@ -192,9 +208,15 @@ async function main() {
   };
   const changed = () => { moved = true; stillSince = performance.now(); refined = false; viewer.generation++; };
   const tick = async () => {
-    if (!busy) {
-      if (moved) { moved = false; await show(movingScale()); }
-      else if (!refined && performance.now() - stillSince > STILL_MS) { refined = (await show(1)) !== null; }
+    try {
+      if (!busy) {
+        if (moved) { moved = false; await show(movingScale()); }
+        else if (!refined && performance.now() - stillSince > STILL_MS) { refined = (await show(1)) !== null; }
+      }
+    } catch (error) {  // shown, and the loop goes on (the next move tries again)
+      busy = false;
+      refined = true;
+      say(`rendering failed: ${error.message || error}`, true);
     }
     requestAnimationFrame(tick);
   };
