@@ -14,8 +14,6 @@ serves without them (one thread). Runs one after the other; nothing else should 
 from __future__ import annotations
 
 import argparse
-import functools
-import http.server
 import shutil
 import sys
 import threading
@@ -33,7 +31,7 @@ from export.format.conventions import pose_to_data_frame, to_file_intrinsics  # 
 from export.format.runtime import open_model  # noqa: E402
 from viewer.headless import HeadlessRenderer  # noqa: E402
 from viewer.pipeline import view_intrinsics  # noqa: E402
-from viewer.site import SiteServer, site_server, write_site  # noqa: E402
+from viewer.site import site_server, write_site  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 DEFAULT_MODELS = [OUT / "llff_fern_8_900s" / "model.onnx",
@@ -45,12 +43,6 @@ ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--use-angle=swiftsha
 TIMED = """async (c) => { const start = performance.now(); const r = await nerfViewer.render(c);
   return {ms: performance.now() - start, samples: r.samplesPerRay, times: r.times,
           isolated: self.crossOriginIsolated}; }"""
-
-
-def plain_server(site: Path) -> SiteServer:
-    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(site))
-    handler.log_message = lambda *args: None
-    return SiteServer(("127.0.0.1", 0), handler)
 
 
 def file_camera(metadata: dict, size: int):
@@ -80,7 +72,7 @@ def main() -> int:
             model = open_model(path)
             site = OUT / f"web_{path.parent.name}"
             write_site(path, site, overwrite=True)
-            server = plain_server(site) if args.no_isolation else site_server(site, 0)
+            server = site_server(site, 0, isolated=not args.no_isolation)
             threading.Thread(target=server.serve_forever, daemon=True).start()
             page = browser.new_page()
             start = time.perf_counter()

@@ -328,7 +328,8 @@ def _match(database: Path, pairs: list[tuple[str, str]], work: Path, options: Sf
         # pair generators in one call (the bar moves once)
         with progress_bar(total=len(pairs), desc=desc, unit="pair", disable=options.quiet,
                           leave=False) as bar:
-            sequential = len(pairs) < len(set(sum(pairs, ()))) * (len(set(sum(pairs, ()))) - 1) // 2
+            names = {name for pair in pairs for name in pair}
+            sequential = len(pairs) < len(names) * (len(names) - 1) // 2
             if sequential and not guided:
                 pairing = pycolmap.SequentialPairingOptions()
                 pairing.overlap = SEQUENTIAL_OVERLAP

@@ -65,8 +65,8 @@ def scene_document(metadata: dict, name: str) -> dict:
     document = {key: metadata[key] for key in SCENE_KEYS if key in metadata}
     camera = orbit_camera(metadata)
     document["orbit"] = {
-        "target": camera.target.tolist(), "radius": camera._initial[0],
-        "azimuth": camera._initial[1], "elevation": camera._initial[2], "up": camera.up.tolist(),
+        "target": camera.target.tolist(), "radius": camera.radius,  # at its reset state
+        "azimuth": camera.azimuth, "elevation": camera.elevation, "up": camera.up.tolist(),
         "min_radius": camera.min_radius, "max_radius": camera.max_radius,
         "max_swing": camera.max_swing, "rotate_speed": camera.rotate_speed,
         "pan_speed": camera.pan_speed, "zoom_factor": camera.zoom_factor}
@@ -113,9 +113,13 @@ class SiteHandler(http.server.SimpleHTTPRequestHandler):
                       ".wasm": "application/wasm", ".onnx": "application/octet-stream",
                       ".frag": "text/plain", ".vert": "text/plain"}
 
+    isolated = True
+    """Send COOP/COEP (False: as a plain static host would, for the one-thread case)."""
+
     def end_headers(self):
-        self.send_header("Cross-Origin-Opener-Policy", "same-origin")
-        self.send_header("Cross-Origin-Embedder-Policy", "require-corp")
+        if self.isolated:
+            self.send_header("Cross-Origin-Opener-Policy", "same-origin")
+            self.send_header("Cross-Origin-Embedder-Policy", "require-corp")
         self.send_header("Cache-Control", "no-store")
         super().end_headers()
 
@@ -128,12 +132,16 @@ class SiteServer(socketserver.ThreadingMixIn, http.server.HTTPServer):
     allow_reuse_address = True
 
 
-def site_server(site: str | Path, port: int = 8000, host: str = "127.0.0.1") -> SiteServer:
-    """A server of `site` (not yet serving: call serve_forever); port 0 picks a free one."""
+def site_server(site: str | Path, port: int = 8000, host: str = "127.0.0.1",
+                isolated: bool = True) -> SiteServer:
+    """A server of `site` (not yet serving: call serve_forever); port 0 picks a free one.
+    isolated=False leaves out the COOP/COEP headers (tests and benchmarks of the one-thread
+    page)."""
     site = Path(site)
     if not (site / "index.html").is_file() or not (site / "scene.json").is_file():
         raise UserError(f"{site}: not a site written by `nerf-view MODEL.onnx --web {site}`")
-    handler = functools.partial(SiteHandler, directory=str(site))
+    handler = type("Handler", (SiteHandler,), {"isolated": isolated})
+    handler = functools.partial(handler, directory=str(site))
     try:
         return SiteServer((host, port), handler)
     except OSError as error:

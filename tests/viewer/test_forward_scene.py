@@ -35,6 +35,21 @@ def forward_cameras(n: int = 4) -> tuple[np.ndarray, np.ndarray]:
     return poses, K
 
 
+def slab_field(scene_model, poses, K, height: int, width: int) -> FastField:
+    """A random fast field over the NDC box of these cameras (seed 0), its occupancy grid
+    carved to a slab: nothing in the nearest third of NDC z, so skipping has work to do."""
+    center, half = warped_box(scene_model, poses, np.stack([K] * len(poses)), height, width,
+                              0.0, 1.0)
+    torch.manual_seed(0)
+    field = FastField(FastConfig(center=center, radius=half, resolutions=(4, (8, 6, 5)),
+                                 occupancy_resolution=16))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.normal_(0.0, 1.5)
+        field.occupancy[:, :, :5] = False
+    return field
+
+
 @pytest.fixture(scope="module")
 def forward_model(tmp_path_factory) -> dict:
     """A random fast field over the NDC box of forward_cameras, its occupancy grid carved to
@@ -42,14 +57,7 @@ def forward_model(tmp_path_factory) -> dict:
     folder = tmp_path_factory.mktemp("forward")
     poses, K = forward_cameras()
     scene_model = forward_scene_model(K, H, W)
-    center, half = warped_box(scene_model, poses, np.stack([K] * len(poses)), H, W, 0.0, 1.0)
-    torch.manual_seed(0)
-    field = FastField(FastConfig(center=center, radius=half, resolutions=(4, (8, 6, 5)),
-                                 occupancy_resolution=16))
-    with torch.no_grad():
-        for grid in field.grids:
-            grid.normal_(0.0, 1.5)
-        field.occupancy[:, :, :5] = False  # nothing in the nearest third of NDC z
+    field = slab_field(scene_model, poses, K, H, W)
     render_config = {"near": 0.0, "far": 1.0, "n_samples": SAMPLES, "height": H, "width": W,
                      "intrinsics": K.tolist(), "poses": poses.tolist(),
                      "scene_center": [0.0, 0.0, 2.0], "scene_radius": 2.0,

@@ -5,8 +5,6 @@ input. Skips with the reason where Chromium, playwright or onnxruntime-web is mi
 
 from __future__ import annotations
 
-import functools
-import http.server
 import shutil
 import threading
 from pathlib import Path
@@ -20,15 +18,14 @@ from export.format.conventions import pose_to_data_frame, to_file_intrinsics
 from export.format.runtime import open_model
 from export.format.scene_model import forward_scene_model
 from export.onnx_export import export_checkpoint
+from tests.viewer.test_forward_scene import slab_field
 from train.checkpoint import save_checkpoint
-from train.fast import FastConfig, FastField
 from train.models import NerfConfig, NerfMLP
 from train.procedural import procedural_intrinsics, procedural_poses
-from train.scene_model import warped_box
 from viewer import cli
 from viewer.headless import HeadlessRenderer
 from viewer.pipeline import to_uint8
-from viewer.site import RUNTIME, SiteServer, site_server, write_site
+from viewer.site import RUNTIME, site_server, write_site
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 playwright = pytest.importorskip("playwright.sync_api",
@@ -71,14 +68,7 @@ def forward_model(folder: Path) -> Path:
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, 0, 3] = np.linspace(-0.2, 0.2, n)
     scene_model = forward_scene_model(K, H, W)
-    center, half = warped_box(scene_model, poses, np.stack([K] * n), H, W, 0.0, 1.0)
-    torch.manual_seed(0)
-    field = FastField(FastConfig(center=center, radius=half, resolutions=(4, (8, 6, 5)),
-                                 occupancy_resolution=16))
-    with torch.no_grad():
-        for grid in field.grids:
-            grid.normal_(0.0, 1.5)
-        field.occupancy[:, :, :5] = False
+    field = slab_field(scene_model, poses, K, H, W)
     data_from_world = np.diag([2.0, 2.0, 2.0, 1.0])
     data_from_world[:3, 3] = [0.5, -1.0, 3.0]
     render_config = {"near": 0.0, "far": 1.0, "n_samples": 24, "height": H, "width": W,
@@ -222,9 +212,7 @@ def test_a_link_to_the_view_opens_the_same_view_and_a_drag_moves_it(browser, sit
 def test_without_cross_origin_isolation_the_page_still_renders(browser, sites):
     """Any static host: no COOP/COEP headers, so one WASM thread; the same frame."""
     _, root, url = sites
-    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(root))
-    handler.log_message = lambda *args: None
-    server = SiteServer(("127.0.0.1", 0), handler)
+    server = site_server(root, 0, isolated=False)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
         camera = {"pose": np.eye(4).tolist(), "intrinsics": [[20, 0, 6], [0, 20, 6], [0, 0, 1]],
