@@ -145,9 +145,10 @@ def require_scene(metadata: dict, source: str) -> None:
         raise UserError(f"{source}: an image model has no scene box or density; --mesh and "
                         "--points need a scene model (kind nerf or fast)")
     if (metadata.get("scene_model") or {}).get("kind", "object") != "object":
-        raise UserError(f"{source}: a {metadata['scene_model']['kind']} scene model's space is "
-                        "warped (NDC: a room to infinity, not an object in a box); --mesh and "
-                        "--points take object models (train with --scene object)")
+        raise UserError(f"{source}: the {metadata['scene_model']['kind']} scene model's space "
+                        "is warped (NDC or contracted: a room out to infinity, not an object in "
+                        "a box); --mesh and --points take object models (train with --scene "
+                        "object)")
 
 
 def scene_box(metadata: dict, occupancy: OccupancyGrid | None = None,

@@ -18,8 +18,7 @@ from export.format.metadata import IMAGE_INPUTS, IMAGE_KIND, SCENE_INPUTS
 from export.format.scene_model import SceneModel
 from export.onnx_export import graph_module, require_exporter
 from train.rays import get_rays
-from train.sampling import stratified_sampling
-from train.scene_model import warp_rays
+from train.scene_model import sample_along_rays, warp_rays
 
 PARITY_ATOL = 1e-5
 PARITY_RTOL = 1e-5
@@ -86,8 +85,10 @@ def parity_inputs(metadata: dict, n_random: int = 10_000, max_rays: int = 1024,
 
     scene_model = SceneModel.from_dict(metadata.get("scene_model"))
     # the network's points: the world around the scene, or a warped scene's space (NDC: ±1)
+    # (unbounded: the contracted cube ±2)
     center = np.zeros(3) if scene_model.warped else np.asarray(metadata["scene_center"])
-    radius = 1.0 if scene_model.warped else float(metadata["scene_radius"]) or 1.0
+    radius = (2.0 if scene_model.contracted else 1.0) if scene_model.warped else \
+        float(metadata["scene_radius"]) or 1.0
     random_set = {
         "points": center + radius * rng.uniform(-1, 1, (n_random, 3)),
         "directions": rng.normal(size=(n_random, 3)),
@@ -98,8 +99,8 @@ def parity_inputs(metadata: dict, n_random: int = 10_000, max_rays: int = 1024,
     origins, directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
     keep = torch.linspace(0, len(origins) - 1, min(max_rays, len(origins))).round().long()
     origins, directions, seen = warp_rays(scene_model, origins[keep], directions[keep])
-    points, _ = stratified_sampling(origins, directions, metadata["near"], metadata["far"],
-                                    metadata["n_samples"])
+    points, _, _ = sample_along_rays(scene_model, origins, directions, metadata["near"],
+                                     metadata["far"], metadata["n_samples"])
     per_sample = seen.unsqueeze(-2).expand(points.shape)
     rays_set = {"points": points.reshape(-1, 3).numpy(),
                 "directions": per_sample.reshape(-1, 3).numpy()}

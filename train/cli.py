@@ -256,11 +256,13 @@ def _add_scene_data_arguments(p) -> None:
     p.add_argument("--downscale", type=positive_int, metavar="N",
                    help="LLFF or COLMAP folder: its images_N/ (or images/ resized N times; "
                         "default: images/)")
-    p.add_argument("--scene", choices=("object", "forward"), dest="scene_model",
-                   help="scene model of an LLFF or COLMAP capture: forward (NDC: forward-facing "
-                        "captures, the room behind included) or object (a box around an object; "
-                        "default: forward when the cameras face one way, else object; every "
-                        "other format is an object)")
+    p.add_argument("--scene", choices=("object", "forward", "unbounded"), dest="scene_model",
+                   help="scene model of a real capture (LLFF, COLMAP folder or transforms.json): "
+                        "forward (NDC: forward-facing captures, the room behind included), "
+                        "unbounded (contracted space: captures all around a place, the room "
+                        "included) or object (a box around an object; default: forward when "
+                        "the cameras face one way, else unbounded, or object when the views "
+                        "show a uniform background; nerf_synthetic and .npz data are objects)")
     p.add_argument("--masks", type=Path, metavar="DIR",
                    help="one mask image per view (<name>.png or mask_<name>.png, white = "
                         "object): the views' alpha, for the visual hull and --background")
@@ -577,11 +579,11 @@ def _run_eval(args) -> int:
         close = None
     try:
         background = args.background or tuple(metadata.get("background", (0.0, 0.0, 0.0)))
-        capture = is_llff_folder(data) or is_colmap_folder(data)
+        kind = SceneModel.from_dict(metadata.get("scene_model"), str(args.model)).kind
+        # a capture's frame and scale come from its scene model's normalisation, not --scale
+        capture = is_llff_folder(data) or is_colmap_folder(data) or kind != "object"
         scene = load_scene(args.data, size=args.size, background=background, split=split,
-                           downscale=args.downscale,  # the model's own scene model:
-                           scene_model=SceneModel.from_dict(metadata.get("scene_model"),
-                                                            str(args.model)).kind,
+                           downscale=args.downscale, scene_model=kind,  # the model's own
                            scale=args.scale or (None if capture else trained_scale(metadata)))
         result = evaluate_views(render, views_from_scene(scene), progress=not args.quiet)
     finally:

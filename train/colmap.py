@@ -51,12 +51,13 @@ from PIL import Image, UnidentifiedImageError
 
 from export.format.conventions import from_file_intrinsics, scale_intrinsics
 from export.format.errors import UserError
-from export.format.scene_model import FORWARD
+from export.format.scene_model import FORWARD, UNBOUNDED
 from export.format.posefile import composite
 from train.colmap_files import (CAMERA_MODELS, MODEL_IDS, ColmapCamera, ColmapImage, ColmapModel,
                                 model_folder, read_model)
-from train.images import read_image
+from train.images import read_image, shows_background
 from train.llff import (IMAGE_SUFFIXES, box_resize, choose_scene_model, forward_scene,
+                        unbounded_scene,
                         llff_split, object_scene)
 from train.scene import Scene
 
@@ -119,9 +120,10 @@ def load_colmap(path: str | os.PathLike, split: str | None = None, downscale: in
     K = intrinsics[chosen]
     view_intrinsics = None if np.allclose(K, K[:1]) else K.astype(np.float32)
     names = [str(PurePosixPath(views[i].name).with_suffix("")) for i in chosen]
-    kind = choose_scene_model(scene_model, is_forward_facing(poses), path)
+    real = alpha is None and not shows_background(images, background)
+    kind = choose_scene_model(scene_model, is_forward_facing(poses), path, real)
     # the NDC reference is the capture's first view, whichever views the split holds
-    make = forward_scene if kind == FORWARD else object_scene
+    make = {FORWARD: forward_scene, UNBOUNDED: unbounded_scene}.get(kind, object_scene)
     scene = make(images, poses, intrinsics[0], bounds, chosen, names, str(path), background)
     return dataclasses.replace(scene, intrinsics=K[0].astype(np.float32), alpha=alpha,
                                view_intrinsics=view_intrinsics)

@@ -40,10 +40,11 @@ from export.format.conventions import GL_TO_CV, from_file_intrinsics, scale_intr
 from export.format.errors import UserError, check_memory
 from export.format.posefile import (check_images, check_poses, composite, read_npz, read_posed_npz,
                                     write_posed_npz)
-from export.format.scene_model import FORWARD, OBJECT
-from train.images import read_image
+from export.format.scene_model import FORWARD, OBJECT, UNBOUNDED
+from train.images import read_image, shows_background
 from train.colmap import is_colmap_folder, is_forward_facing, load_colmap
-from train.llff import choose_scene_model, forward_scene, is_llff_folder, load_llff
+from train.llff import (choose_scene_model, forward_scene, is_llff_folder, load_llff,
+                        unbounded_scene)
 from train.procedural import PROCEDURAL_NAME, make_procedural_scene
 from train.scene import DEFAULT_HOLDOUT_COUNT, Scene
 from train.transforms import ALL, derive_bounds, is_transforms_source, read_split
@@ -88,8 +89,9 @@ def load_scene(
         other sources have one set of views: None or "all".
     downscale: an LLFF or COLMAP folder's images_N (`train.llff`, `train.colmap`); refused
         for the other sources, which take `size`.
-    scene_model: "object" or "forward" for an LLFF or COLMAP folder (None: from the data,
-        `train.llff.choose_scene_model`); the other sources are objects (None or "object").
+    scene_model: "object", "forward" or "unbounded" for an LLFF or COLMAP folder or a real
+        capture's transforms.json (None: from the data, `train.llff.choose_scene_model`); the
+        other sources are objects (None or "object").
     """
     background_rgb = _parse_background(background)
     if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer))
@@ -210,9 +212,11 @@ def load_transforms(
     (0.667 / 2 at the default), as lego_100.npz was made.
     transforms.json: scale default 1; near, far and the scene box from the cameras or the
     file's instant-ngp box (`transforms.derive_bounds`, whose docstring has the rule), × scale.
-    A real capture whose cameras face one way (`colmap.is_forward_facing`; RGB images that do
-    not show a uniform background, `shows_background`) is a forward scene (`llff.forward_scene`; scene_model "object" keeps the box): the frame from
-    all the file's cameras whatever the split, every view's depth bounds derive_bounds' near
+    A real capture (RGB images that do not show a uniform background, `shows_background`)
+    whose cameras face one way (`colmap.is_forward_facing`) is a forward scene
+    (`llff.forward_scene`), one whose cameras look around an unbounded one
+    (`llff.unbounded_scene`); scene_model "object" keeps the box. The frame comes from all
+    the file's cameras whatever the split, every view's depth bounds derive_bounds' near
     and far (the file has none of its own).
     """
     data = read_split(path, split)
@@ -230,20 +234,24 @@ def load_transforms(
     Ks = np.stack(Ks).astype(np.float32)
     shared = bool(np.allclose(Ks, Ks[0], rtol=1e-6, atol=1e-6))
     real = not has_alpha and not shows_background(images, background)
-    if not synthetic and choose_scene_model(scene_model, real and is_forward_facing(poses),
-                                            path) == FORWARD:
-        if scale != 1.0:
-            raise UserError(f"--scale: {path} is a forward-facing capture, whose scale the "
-                            f"forward scene model sets (--scene object to scale it)")
+    kind = OBJECT
+    if not synthetic:
+        # one rule for every split: the scene model, the frame and the bounds from all the
+        # file's cameras (a test split's few views may all face one way)
         every = read_split(path, ALL) if data.split != ALL else data
+        all_poses = np.stack([frame.pose for frame in every.frames])
+        kind = choose_scene_model(scene_model, real and is_forward_facing(all_poses), path, real)
+    if kind in (FORWARD, UNBOUNDED):
+        if scale != 1.0:
+            raise UserError(f"--scale: {path} is a real capture, whose scale its {kind} "
+                            f"scene model sets (--scene object to scale it)")
         names = [frame.name for frame in every.frames]
         chosen = np.array([names.index(frame.name) for frame in data.frames])
-        all_poses = np.stack([frame.pose for frame in every.frames])
-        # one rule for every split: the frame and the bounds from all the file's cameras
         found = derive_bounds(all_poses, [file_Ks[0]] * len(names), [file_sizes[0]] * len(names))
         depth = np.tile([found.near, found.far], (len(names), 1))
-        scene = forward_scene(np.stack(images), all_poses, Ks[0], depth, chosen,
-                              [frame.name for frame in data.frames], str(path), background)
+        make = forward_scene if kind == FORWARD else unbounded_scene
+        scene = make(np.stack(images), all_poses, Ks[0], depth, chosen,
+                     [frame.name for frame in data.frames], str(path), background)
         return dataclasses.replace(scene, view_intrinsics=None if shared else Ks)
     if scene_model is not None and scene_model != OBJECT:
         raise UserError(f"--scene {scene_model}: {path} is a nerf_synthetic folder, an object")
@@ -255,20 +263,6 @@ def load_transforms(
                  view_intrinsics=None if shared else Ks,
                  names=[frame.name for frame in data.frames], bounds=bounds,
                  data_from_world=_undo_scale(None, scale))
-
-
-UNIFORM_BACKGROUND_SHARE = 0.05
-"""A capture whose views show their background colour (within 2/255) in at least this share
-of the pixels is an object over a uniform background (`hull.foreground_mask`'s rule), not a
-photographed place."""
-
-
-def shows_background(images, background) -> bool:
-    """Whether the views [N][H, W, 3] show the uniform `background` (UNIFORM_BACKGROUND_SHARE)."""
-    colour = np.asarray(background, np.float32)
-    share = np.mean([float((np.abs(np.asarray(view) - colour).max(axis=-1) <= 2.0 / 255.0)
-                           .mean()) for view in images])
-    return bool(share >= UNIFORM_BACKGROUND_SHARE)
 
 
 def _load_views(data, size: int | None, background):

@@ -21,9 +21,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from export.format.conventions import LAST_DELTA
+from export.format.scene_model import SceneModel
 from train.encoding import encoded_dim, positional_encoding
 from train.rendering import RenderResult
-from train.sampling import stratified_sampling
+from train.scene_model import sample_along_rays
 
 
 @dataclass
@@ -200,9 +201,10 @@ class FastField(nn.Module):
         return inside & self.occupancy[cell[..., 0], cell[..., 1], cell[..., 2]]
 
     @torch.no_grad()
-    def update_occupancy(self, threshold: float, decay: float = 0.95,
+    def update_occupancy(self, threshold: float | torch.Tensor, decay: float = 0.95,
                          generator: torch.Generator | None = None, chunk: int = 2**17) -> float:
-        """Re-estimate σ at one random point per cell; keep max(decayed EMA, new); threshold.
+        """Re-estimate σ at one random point per cell; keep max(decayed EMA, new); threshold
+        (one density, or one per cell [G, G, G]: `train.scene_model.occupancy_threshold`).
 
         Returns the occupied fraction.
         """
@@ -220,7 +222,8 @@ class FastField(nn.Module):
         # the network, and nothing could ever become occupied again.
         candidates = self.occupancy_density if hull is None else self.occupancy_density[hull]
         if candidates.numel():
-            threshold = min(threshold, float(candidates.mean()))
+            threshold = torch.clamp(torch.as_tensor(threshold, dtype=torch.float32),
+                                    max=float(candidates.mean()))
         occupied = self.occupancy_density > threshold
         # dilate by one cell so surfaces between cell centres are not clipped
         occupied = F.max_pool3d(occupied[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
@@ -246,7 +249,7 @@ def _exclusive_transmittance(tau, is_last, ray_index, n_rays):
 def render_rays(field: FastField, origins, directions, near, far, n_samples, perturb=False,
                 generator=None, use_occupancy=True, autocast=None, intermediates=True,
                 prune_below: float | None = None, view_directions=None,
-                losses: dict | None = None):
+                losses: dict | None = None, scene_model=None):
     """Volume-render rays through the field, evaluating only samples in occupied cells.
 
     origins, directions: [n_rays, 3] (directions not normalised). Samples are the handout's
@@ -262,11 +265,13 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
     view_directions: [n_rays, 3] the directions the network sees (a warped scene's world
     directions, `train.scene_model.warp_rays`); None: `directions`.
     losses: a dict to which training's regularisers of the packed samples are added:
-    "distortion" (`distortion_loss`, the mean over the rays).
+    "distortion" (`distortion_loss`, the mean over the rays, in the samples' s).
+    scene_model: places the samples (`train.scene_model.sample_along_rays`: an unbounded
+    scene's are contracted; None: the handout's).
     """
     n_rays = origins.shape[0]
-    points, depths = stratified_sampling(origins, directions, near, far, n_samples,
-                                         perturb=perturb, generator=generator)
+    points, depths, spacing = sample_along_rays(scene_model, origins, directions, near, far,
+                                                n_samples, perturb=perturb, generator=generator)
     if use_occupancy:
         ray_index, sample_index = torch.nonzero(field.occupied(points), as_tuple=True)
     else:
@@ -298,8 +303,9 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
     weights = transmittance * alpha
 
     if losses is not None:
-        bin_width = (far - near) / n_samples
-        losses["distortion"] = distortion_loss(weights, t, bin_width, ray_index, n_rays)
+        bin_width = (scene_model or SceneModel()).sample_spacing(n_samples, near, far)
+        s = spacing[ray_index, sample_index]  # t, or an unbounded scene's s = g(t)
+        losses["distortion"] = distortion_loss(weights, s, bin_width, ray_index, n_rays)
     out_rgb = torch.zeros(n_rays, 3).index_add(0, ray_index, weights[:, None] * rgb)
     out_depth = torch.zeros(n_rays).index_add(0, ray_index, weights * t)
     out_opacity = torch.zeros(n_rays).index_add(0, ray_index, weights)

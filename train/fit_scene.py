@@ -42,7 +42,7 @@ from train.presets import ScenePreset
 from train.render import render_view
 from train.rendering import RenderResult
 from train.scene import Scene
-from train.scene_model import warped_box
+from train.scene_model import unbounded_box, warped_box
 from train.stopping import StopSignals, TrainingInterrupted
 from train.steps import TrainState, choose_step, make_state
 
@@ -478,11 +478,21 @@ def _resume(run: _Run, checkpoint: str | Path, preset: ScenePreset):
     return model, optimizer
 
 
+UNBOUNDED_CELLS = 4.0 / 3.0
+"""An unbounded scene's grids have this many times the preset's cells per side: the contracted
+cube [−2, 2]³ gives the unit region half of them, the room around it the rest."""
+
+
 def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, torch.nn.Module]:
     """(kind, module) for the preset's model config. The fast field's box is the scene's
     bounds, shrunk to the visual hull of the training views (`train_idx`) when there is one."""
     if preset.kind == "fast":
         center, radius = scene.scene_bounds()
+        if scene.scene_model is not None and scene.scene_model.contracted:
+            center, radius = unbounded_box()
+            resolutions = tuple(int(round(UNBOUNDED_CELLS * r)) for r in preset.model.resolutions)
+            return "fast", FastField(dataclasses.replace(preset.model, center=center,
+                                                         radius=radius, resolutions=resolutions))
         if scene.scene_model is not None and scene.scene_model.warped:
             index = np.arange(scene.n_views) if train_idx is None else train_idx
             center, radius = warped_box(scene.scene_model, scene.poses[index],
@@ -541,5 +551,7 @@ def _normalise(depth: np.ndarray) -> np.ndarray:
     positive = depth[depth > 0]
     if positive.size == 0:
         return depth
-    low, high = float(positive.min()), float(positive.max())
+    # percentiles, not the extremes: an unbounded scene's few rays that reach its last sample
+    # (t ~ 60) would leave every other depth black
+    low, high = (float(v) for v in np.percentile(positive, [1.0, 99.0]))
     return np.clip((depth - low) / max(high - low, 1e-8), 0, 1) * (depth > 0)

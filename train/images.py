@@ -95,3 +95,17 @@ def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
     array = (array * 255.0 + 0.5).astype(np.uint8)
     with atomic_path(path) as tmp:
         Image.fromarray(array).save(tmp)
+
+
+UNIFORM_BACKGROUND_SHARE = 0.05
+"""A capture whose views show their background colour (within 2/255) in at least this share
+of the pixels is an object over a uniform background (`hull.foreground_mask`'s rule), not a
+photographed place."""
+
+
+def shows_background(images, background) -> bool:
+    """Whether the views [N][H, W, 3] show the uniform `background` (UNIFORM_BACKGROUND_SHARE)."""
+    colour = np.asarray(background, np.float32)
+    share = np.mean([float((np.abs(np.asarray(view) - colour).max(axis=-1) <= 2.0 / 255.0)
+                           .mean()) for view in images])
+    return bool(share >= UNIFORM_BACKGROUND_SHARE)

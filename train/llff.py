@@ -35,8 +35,9 @@ from PIL import Image
 
 from export.format.conventions import from_file_intrinsics, pose_from_data_frame
 from export.format.errors import UserError
-from export.format.scene_model import (FORWARD, OBJECT, forward_normalisation,
-                                       forward_scene_model)
+from export.format.scene_model import (FORWARD, OBJECT, UNBOUNDED, SceneModel,
+                                       forward_normalisation, forward_scene_model,
+                                       unbounded_normalisation)
 from train.images import read_image
 from train.scene import Scene
 
@@ -127,8 +128,8 @@ def load_llff(path: str | os.PathLike, split: str | None = None, downscale: int 
                         f"of {poses_file}'s {full_W:g}x{full_H:g}")
     f = focal * W / full_W
     K = from_file_intrinsics([[f, 0.0, 0.5 * W], [0.0, f, 0.5 * H], [0.0, 0.0, 1.0]])
-    make = forward_scene if choose_scene_model(scene_model, True, path) == FORWARD else \
-        object_scene  # LLFF captures are forward-facing
+    make = {FORWARD: forward_scene, UNBOUNDED: unbounded_scene}.get(
+        choose_scene_model(scene_model, True, path), object_scene)  # LLFF: forward-facing
     return make(np.stack(images), poses, K, bounds, chosen, [files[i].stem for i in chosen],
                 str(path), background)
 
@@ -139,12 +140,32 @@ OBJECT_FAR_MARGIN = 1.1
 nearest near bound to this times its farthest far bound."""
 
 
-def choose_scene_model(asked: str | None, forward_facing: bool, source) -> str:
-    """The scene model of a capture: `asked` ("object", "forward"; None: forward when its
-    cameras face one way, else object). Printed by `nerf-train scene`; --scene overrides."""
-    if asked not in (None, OBJECT, FORWARD):
-        raise UserError(f"--scene {asked}: {source} can be {OBJECT} or {FORWARD}")
-    return asked or (FORWARD if forward_facing else OBJECT)
+def choose_scene_model(asked: str | None, forward_facing: bool, source, real: bool = True) -> str:
+    """The scene model of a capture: `asked` ("object", "forward", "unbounded"), or when None,
+    forward when its cameras face one way, else unbounded for a real capture (no uniform
+    background: the room is in the photos) and object for one over a uniform background.
+    Printed by `nerf-train scene`; --scene overrides."""
+    if asked not in (None, OBJECT, FORWARD, UNBOUNDED):
+        raise UserError(f"--scene {asked}: {source} can be {OBJECT}, {FORWARD} or {UNBOUNDED}")
+    return asked or (FORWARD if forward_facing else UNBOUNDED if real else OBJECT)
+
+
+def unbounded_scene(images: np.ndarray, poses: np.ndarray, K: np.ndarray, bounds, chosen,
+                    names: list[str], name: str, background=(0.0, 0.0, 0.0)) -> Scene:
+    """The unbounded Scene of a capture all around a place (`forward_scene`'s arguments; the
+    bounds are not needed): the cameras normalised (`unbounded_normalisation`, recorded as
+    data_from_world), samples from UNBOUNDED_NEAR to UNBOUNDED_FAR, contracted
+    (export/format/scene_model.py); the orbit about the origin, where the cameras look."""
+    world_from_data, _ = unbounded_normalisation(poses)
+    data_from_world = np.linalg.inv(world_from_data)
+    world_poses = pose_from_data_frame(poses, data_from_world)
+    near, far = SceneModel(UNBOUNDED).sample_range
+    return Scene(images=np.asarray(images, np.float32),
+                 poses=world_poses[chosen].astype(np.float32),
+                 intrinsics=np.asarray(K, np.float32), near=near, far=far, name=name,
+                 background=tuple(background), names=list(names),
+                 bounds=(np.zeros(3, np.float32), 1.0), data_from_world=data_from_world,
+                 scene_model=SceneModel(UNBOUNDED), progress_views=1)
 
 
 def object_scene(images: np.ndarray, poses: np.ndarray, K: np.ndarray, bounds: np.ndarray,

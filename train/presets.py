@@ -146,6 +146,10 @@ SCENE_MODEL_CHANGES: dict[tuple[str, str], dict] = {
     # quarter of the steps (its dense gradients) and 0.5 dB at 300 s (BENCHMARKS.md,
     # "Session 12").
     ("fast", "forward"): {"n_samples": 64, "distortion_weight": 0.002, "occupancy_warmup": 64},
+    # Captures all around, contracted (export/format/scene_model.py): the preset's 128 samples
+    # (half in the unit region, half for the room out to infinity), the same distortion loss
+    # and early occupancy as forward scenes (no visual hull prunes them either).
+    ("fast", "unbounded"): {"distortion_weight": 0.002, "occupancy_warmup": 64},
 }
 """Preset fields that a scene model changes, per (preset, scene model kind), unless the
 command line sets them (`for_scene_model`)."""

@@ -50,7 +50,7 @@ def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15
                                           directions.reshape(-1, 3))
     rays_per_chunk = max(1, chunk // n_samples)
     parts = [render_rays(model, o, d, near, far, n_samples, view_directions=v,
-                         prune_below=prune_below)
+                         prune_below=prune_below, scene_model=scene_model)
              for o, d, v in zip(origins.split(rays_per_chunk), directions.split(rays_per_chunk),
                                 seen.split(rays_per_chunk))]
     return RenderResult(**{

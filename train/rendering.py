@@ -9,8 +9,7 @@ import torch
 from export.format.conventions import LAST_DELTA
 from train.encoding import positional_encoding
 from train.rays import get_rays
-from train.sampling import stratified_sampling
-from train.scene_model import warp_rays
+from train.scene_model import sample_along_rays, warp_rays
 
 DEFAULT_CHUNK = 2**15
 
@@ -119,8 +118,8 @@ def one_forward_pass(
     ray_origins, ray_directions = get_rays(H, W, intrinsics, pose)
     ray_origins, ray_directions, view_directions = warp_rays(scene_model, ray_origins,
                                                              ray_directions)
-    ray_points, depths = stratified_sampling(
-        ray_origins, ray_directions, near, far, n_samples, perturb=perturb
+    ray_points, depths, _ = sample_along_rays(
+        scene_model, ray_origins, ray_directions, near, far, n_samples, perturb=perturb
     )
     point_chunks, dir_chunks = get_batch(
         ray_points, view_directions, num_x_frequencies, num_d_frequencies, chunksize

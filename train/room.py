@@ -17,6 +17,7 @@ depths. Two camera sets:
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -32,6 +33,9 @@ FORWARD_TARGET = np.array([0.0, -2.0, 1.1])
 ORBIT_RADIUS = 1.3
 COARSE, FINE = 48, 160
 """Texture grid sizes per face: blobs of ~8 cm and of ~2.5 cm on a 4 m wall."""
+NERF_DETAIL = (12, 40)
+"""... and for the NeRF captures (`room_transforms`): blobs of ~30 and ~10 cm, a few pixels
+each at 200 px, where the SfM texture is pixel noise no field can interpolate."""
 
 
 def look_at(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -85,7 +89,8 @@ def _lookup(texture: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return top * (1 - fy) + bottom * fy
 
 
-def _box_faces(origin, directions, box, inside: bool, seed: int, best, colour) -> None:
+def _box_faces(origin, directions, box, inside: bool, seed: int, best, colour,
+               detail=(COARSE, FINE)) -> None:
     """Ray-cast the 6 faces of `box` (seen from inside or outside), nearest hit wins."""
     extent = box[1] - box[0]
     for axis in range(3):
@@ -101,30 +106,31 @@ def _box_faces(origin, directions, box, inside: bool, seed: int, best, colour) -
             closer = (t > 0) & within & facing & (t < best)
             u, v = ((hit[..., a] - box[0, a]) / extent[a] for a in others)
             face = seed + 10 * axis + side
-            texture = 0.6 * _lookup(_texture(face, COARSE), u, v) \
-                + 0.4 * _lookup(_texture(100 + face, FINE), u, v)
+            texture = 0.6 * _lookup(_texture(face, detail[0]), u, v) \
+                + 0.4 * _lookup(_texture(100 + face, detail[1]), u, v)
             colour[closer] = texture[closer]
             best[closer] = t[closer]
 
 
 def render_room(pose: np.ndarray, K: np.ndarray, width: int, height: int,
-                pillar: bool = False) -> np.ndarray:
-    """[H, W, 3] uint8 view of the room from camera-to-world `pose` (OpenCV) with intrinsics K."""
+                pillar: bool = False, detail=(COARSE, FINE)) -> np.ndarray:
+    """[H, W, 3] uint8 view of the room from camera-to-world `pose` (OpenCV) with intrinsics K;
+    detail: the two texture grids' sizes per face (COARSE, FINE: what SIFT needs)."""
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     pixels = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(K).T
     directions = pixels @ np.asarray(pose)[:3, :3].T
     origin = np.asarray(pose)[:3, 3]
     best = np.full((height, width), np.inf)
     colour = np.zeros((height, width, 3), np.float32)
-    _box_faces(origin, directions, ROOM, True, 0, best, colour)
+    _box_faces(origin, directions, ROOM, True, 0, best, colour, detail)
     if pillar:
-        _box_faces(origin, directions, PILLAR, False, 50, best, colour)
+        _box_faces(origin, directions, PILLAR, False, 50, best, colour, detail)
     return (np.clip(colour, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
 def room_capture(folder: Path, views: int = 8, width: int = 240, height: int = 180,
-                 kind: str = "forward", suffix: str = ".png",
-                 focal: float | None = None) -> tuple[list[str], np.ndarray, np.ndarray]:
+                 kind: str = "forward", suffix: str = ".png", focal: float | None = None,
+                 detail=(COARSE, FINE)) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Write `views` images of the room into `folder` (kind "forward" or "orbit"); returns
     (names, true camera-to-world poses [N, 4, 4] OpenCV, K with pixel centres at integers)."""
     folder = Path(folder)
@@ -135,7 +141,32 @@ def room_capture(folder: Path, views: int = 8, width: int = 240, height: int = 1
     names = []
     for i, pose in enumerate(poses):
         name = f"view_{i:02d}{suffix}"
-        Image.fromarray(render_room(pose, K, width, height, pillar=kind == "orbit")
-                        ).save(folder / name)
+        Image.fromarray(render_room(pose, K, width, height, pillar=kind == "orbit",
+                                    detail=detail)).save(folder / name)
         names.append(name)
     return names, poses, K
+
+
+def room_transforms(folder: Path, views: int = 48, width: int = 200, height: int = 150,
+                    kind: str = "orbit") -> Path:
+    """A capture of the room as a nerfstudio transforms.json beside images/ (the form most real
+    captures arrive in): the orbit around the pillar with the room behind it, a 360° capture
+    with known cameras for training (tests/train/test_unbounded.py, bench/bench_unbounded.py),
+    its train and test lists split as LLFF's (every 8th view from the first is a test view).
+    Returns the transforms.json path."""
+    folder = Path(folder)
+    names, poses, K = room_capture(folder / "images", views, width, height, kind,
+                                   detail=NERF_DETAIL)
+    gl_from_cv = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL's
+    document = {"camera_model": "PINHOLE", "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]),
+                # transforms.json's principal point is in image-plane coordinates
+                "cx": float(K[0, 2] + 0.5), "cy": float(K[1, 2] + 0.5), "w": width, "h": height,
+                "frames": [{"file_path": f"images/{name}",
+                            "transform_matrix": (pose @ gl_from_cv).tolist()}
+                           for name, pose in zip(names, poses)],
+                # the LLFF protocol: every 8th view from the first is a test view
+                "train_filenames": [f"images/{n}" for i, n in enumerate(names) if i % 8],
+                "test_filenames": [f"images/{n}" for i, n in enumerate(names) if not i % 8]}
+    path = folder / "transforms.json"
+    path.write_text(json.dumps(document, indent=2) + "\n")
+    return path

@@ -35,9 +35,8 @@ from train.perf import autocast
 from train.presets import ScenePreset
 from train.rays import get_rays, jitter_in_pixel
 from train.rendering import one_forward_pass, volumetric_rendering
-from train.sampling import stratified_sampling
 from train.scene import Scene
-from train.scene_model import warp_rays
+from train.scene_model import occupancy_threshold, sample_along_rays, warp_rays
 
 
 @dataclass
@@ -176,8 +175,8 @@ def ray_batch_step(state: TrainState, iteration: int) -> float:
     index = _draw(state, state.colours.shape[0]).to(state.device)
     origins, directions, seen = warp_rays(state.scene_model, state.origins[index],
                                           state.directions[index])
-    points, depths = stratified_sampling(origins, directions, state.near, state.far,
-                                         preset.n_samples, perturb=preset.perturb)
+    points, depths, _ = sample_along_rays(state.scene_model, origins, directions, state.near,
+                                          state.far, preset.n_samples, perturb=preset.perturb)
     unit = seen / torch.linalg.vector_norm(seen, dim=-1, keepdim=True)
     unit = unit.unsqueeze(-2).expand_as(points)
     with autocast(preset.precision, state.device):
@@ -206,7 +205,7 @@ def fast_field_step(state: TrainState, iteration: int) -> float:
                          preset.n_samples, perturb=preset.perturb, generator=state.generator,
                          autocast=autocast(preset.precision, state.device),
                          intermediates=False, prune_below=preset.prune_below,
-                         view_directions=seen, losses=losses)
+                         view_directions=seen, losses=losses, scene_model=state.scene_model)
     penalty = None if losses is None else preset.distortion_weight * losses["distortion"]
     if state.background_ray is not None:
         # a background pixel's ray should cross nothing; against a black background a black,
@@ -221,9 +220,10 @@ def fast_field_step(state: TrainState, iteration: int) -> float:
                                          state.colours[index], index)
     loss = _descend(state, prediction, target, penalty)
     if iteration >= preset.occupancy_warmup and iteration % preset.occupancy_every == 0:
-        sample_spacing = (state.far - state.near) / preset.n_samples
+        threshold = occupancy_threshold(state.scene_model, field, preset.occupancy_alpha,
+                                        state.near, state.far, preset.n_samples)
         distributed.update_occupancy(state.world, field, lambda: field.update_occupancy(
-            preset.occupancy_alpha / sample_spacing, generator=state.generator))
+            threshold, generator=state.generator))
     return loss
 
 

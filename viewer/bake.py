@@ -37,6 +37,8 @@ import numpy as np
 
 from export.format.errors import UserError, atomic_path, ensure_dir
 from export.format.occupancy import OccupancyGrid
+from export.format.scene_model import (UNBOUNDED_CENTER, UNBOUNDED_RADIUS, SceneModel,
+                                       step_scale)
 
 CACHE_SUFFIX = ".occupancy.npz"
 DEFAULT_RESOLUTION = 64
@@ -86,8 +88,13 @@ def probe_points(resolution: int, probes: int, center, radius, seed: int = 0,
 
 def _any_probe_occupied(infer, points, probes: int, metadata: dict, sigma_delta: float,
                         batch: int) -> np.ndarray:
-    """bool [n_cells]: some probe of the cell (points: cell-major) has σ·δ > sigma_delta."""
-    delta = (float(metadata["far"]) - float(metadata["near"])) / int(metadata["n_samples"])
+    """bool [n_cells]: some probe of the cell (points: cell-major) has σ·δ > sigma_delta; δ
+    the sample spacing, an unbounded scene's in the world at each probe (`step_scale`)."""
+    scene_model = SceneModel.from_dict(metadata.get("scene_model"))
+    delta = scene_model.sample_spacing(int(metadata["n_samples"]), float(metadata["near"]),
+                                       float(metadata["far"]))
+    if scene_model.contracted:
+        delta = (delta * step_scale(points)).astype(np.float32)
     sigma = np.empty(points.shape[0], np.float32)
     direction = np.zeros((1, 3), np.float32)
     direction[0, 2] = 1.0  # neither model's σ depends on the view direction
@@ -108,6 +115,8 @@ def bake_occupancy(infer, metadata: dict, resolution: int = DEFAULT_RESOLUTION,
     G = int(resolution)
     center = np.asarray(metadata["scene_center"], np.float32)
     radius = float(metadata["scene_radius"])
+    if SceneModel.from_dict(metadata.get("scene_model")).contracted:  # the contracted cube
+        center, radius = np.asarray(UNBOUNDED_CENTER, np.float32), UNBOUNDED_RADIUS
     points = probe_points(G, probes, center, radius)
     occupied = _any_probe_occupied(infer, points, probes, metadata, sigma_delta, batch)
     occupied = occupied.reshape(G, G, G)

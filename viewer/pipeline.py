@@ -51,7 +51,7 @@ from export.format.runtime import DEFAULT_CHUNK, default_threads
 from export.format.scene_model import SceneModel
 from viewer.bake import cached_occupancy
 from viewer.camera import MAX_ELEVATION, OrbitCamera
-from viewer.rays import get_rays, sample_points, stratified_depths
+from viewer.rays import get_rays, sample_points
 from viewer.skipping import SkippingInfer
 
 Infer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -239,16 +239,17 @@ class DenseInfer:
     """The ray-level infer that evaluates every sample: the network on `sample_points` of each
     ray at `depths` [N], every sample seeing its ray's raw direction (the graph normalises it)."""
 
-    def __init__(self, network: Infer, depths):
+    def __init__(self, network: Infer, depths, scene_model: SceneModel | None = None):
         self.network = network
         self.depths = np.asarray(depths, dtype=np.float32)
+        self.scene_model = scene_model or SceneModel()
 
     def infer_rays(self, origins: np.ndarray, directions: np.ndarray, times=None,
                    view_directions=None):
         """origins, directions [n_rays, 3] -> rgb [n_rays·N, 3], sigma [n_rays·N];
         view_directions [n_rays, 3]: what the network sees (None: `directions`)."""
         start = time.perf_counter()
-        points = sample_points(origins, directions, self.depths)
+        points = self.scene_model.warp_samples(sample_points(origins, directions, self.depths))
         seen = directions if view_directions is None else view_directions
         sample_dirs = np.broadcast_to(seen[:, None, :], points.shape)
         points = points.reshape(-1, 3)
@@ -388,12 +389,15 @@ class ScenePipeline:
         self.train_hw = (int(metadata["height"]), int(metadata["width"]))
         self.K = np.asarray(metadata["intrinsics"], dtype=np.float64)
         self.background = tuple(float(c) for c in metadata.get("background", (0.0, 0.0, 0.0)))
-        self.depths = stratified_depths(self.n_samples, self.near, self.far)
         self.scene_model = SceneModel.from_dict(metadata.get("scene_model"))
+        if not self.far > self.near:
+            raise ValueError(f"far must be > near, got near={self.near}, far={self.far}")
+        self.depths = self.scene_model.sample_depths(self.n_samples, self.near, self.far)
         if occupancy is None and not early_stop:
-            self.infer = DenseInfer(network, self.depths)
+            self.infer = DenseInfer(network, self.depths, self.scene_model)
         else:
-            self.infer = SkippingInfer(network, self.depths, occupancy, early_stop or None)
+            self.infer = SkippingInfer(network, self.depths, occupancy, early_stop or None,
+                                       scene_model=self.scene_model)
 
     @classmethod
     def for_model(cls, model, settings: RenderSettings = RenderSettings(),

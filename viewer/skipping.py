@@ -28,6 +28,7 @@ import numpy as np
 
 from export.format.conventions import LAST_DELTA
 from export.format.occupancy import OccupancyGrid
+from export.format.scene_model import SceneModel, contraction_scale
 
 
 def box_interval(grid: OccupancyGrid, origins: np.ndarray, directions: np.ndarray):
@@ -77,16 +78,30 @@ MAX_SLAB = 16
 """The widest slab of early termination's passes (samples of each ray)."""
 
 
+def contract_columns(x, y, z, stack: bool = False):
+    """export.format.scene_model.contract of float32 points given as coordinate columns [k]
+    each (what the skipping builds), float32 again: [x', y', z'], or [k, 3] with stack."""
+    r = np.maximum(np.maximum(np.abs(x), np.abs(y)), np.abs(z))
+    scale = contraction_scale(r)
+    columns = [(c * scale).astype(np.float32) for c in (x, y, z)]
+    return np.stack(columns, axis=1) if stack else columns
+
+
 class SkippingInfer:
     """infer(points [n_rays·N, 3], directions [n_rays·N, 3]) -> (rgb, sigma), skipping samples.
 
     base_infer: the plain per-sample network call (e.g. `onnx_infer(model, chunk)`).
     depths: [N] the pipeline's sample depths (shared by every ray).
+    scene_model: an unbounded one's samples are contracted (`SceneModel.warp_samples`) before
+    the occupancy lookup and the network, and a ray is no straight line in the grid's space,
+    so every sample is a candidate (no slab test); None: not at all.
     """
 
     def __init__(self, base_infer, depths, occupancy: OccupancyGrid | None = None,
-                 early_stop: float | None = None, slab: int = 4):
+                 early_stop: float | None = None, slab: int = 4,
+                 scene_model: SceneModel | None = None):
         self.base_infer = base_infer
+        self.contracted = scene_model is not None and scene_model.contracted
         self.depths = np.asarray(depths, dtype=np.float32)
         self.occupancy = occupancy
         self.early_stop = early_stop
@@ -202,7 +217,8 @@ class SkippingInfer:
         return Packed.of(n_rays, ray[done], sample[done], rgb[done], sigma[done])
 
     def _points(self, origins, directions, ray, sample):
-        return self.depths[sample, None] * directions[ray] + origins[ray]  # sample_points' o + t·d
+        points = self.depths[sample, None] * directions[ray] + origins[ray]  # sample_points' o + t·d
+        return contract_columns(*points.T, stack=True) if self.contracted else points
 
     def _occupied_samples(self, origins, directions):
         """(ray, sample, points) of the occupied samples, in ray-major order.
@@ -215,12 +231,15 @@ class SkippingInfer:
         grid = self.occupancy
         t = self.depths
         n_rays = origins.shape[0]
-        enter, leave = box_interval(grid, origins, directions)
-        margin = 1e-3 * float(t[-1] - t[0]) if len(t) > 1 else np.inf
-        with np.errstate(invalid="ignore"):
-            # the candidates of a ray: enter − margin <= t <= leave + margin
-            first = np.searchsorted(t, enter - margin, side="left")
-            last = np.searchsorted(t, leave + margin, side="right")
+        if self.contracted:  # the contracted cube holds every sample
+            first, last = np.zeros(n_rays, np.int64), np.full(n_rays, len(t), np.int64)
+        else:
+            enter, leave = box_interval(grid, origins, directions)
+            margin = 1e-3 * float(t[-1] - t[0]) if len(t) > 1 else np.inf
+            with np.errstate(invalid="ignore"):
+                # the candidates of a ray: enter − margin <= t <= leave + margin
+                first = np.searchsorted(t, enter - margin, side="left")
+                last = np.searchsorted(t, leave + margin, side="right")
         counts = np.maximum(last - first, 0)
         ray = np.repeat(np.arange(n_rays), counts)
         starts = np.cumsum(counts) - counts  # where each ray's run begins in the flat list
@@ -228,6 +247,8 @@ class SkippingInfer:
         depth = t[sample]
         columns = [depth * np.repeat(directions[:, k], counts) + np.repeat(origins[:, k], counts)
                    for k in range(3)]
+        if self.contracted:
+            columns = contract_columns(*columns)
         occupied = grid.occupied_columns(*columns)
         points = np.stack([c[occupied] for c in columns], axis=1)
         return ray[occupied], sample[occupied], points
@@ -249,7 +270,7 @@ class SkippingInfer:
         the full per-point test."""
         n_rays, N = points.shape[:2]
         grid = self.occupancy
-        if N < 2:
+        if N < 2 or self.contracted:  # (contracted points: rays are curves, test each)
             return grid.occupied(points)
         t = self.depths - self.depths[0]
         p0 = points[:, 0]

@@ -207,7 +207,7 @@ def test_poses_and_intrinsics(tmp_path, fmt):
     """The loaded c2w are the fixture's; K is COLMAP's with cx, cy − ½; and every keypoint
     the files hold is where the loaded camera projects its point, half a pixel up-left."""
     capture = object_capture()
-    scene = load_colmap(colmap_folder(tmp_path, capture, fmt), split="all")
+    scene = load_colmap(colmap_folder(tmp_path, capture, fmt), split="all", scene_model="object")
     assert scene.scene_model is None and scene.data_from_world is None
     np.testing.assert_allclose(scene.poses, capture.poses, atol=1e-6)
     np.testing.assert_allclose(scene.intrinsics, file_K(), atol=1e-6)
@@ -242,7 +242,8 @@ def test_simple_pinhole_and_per_view_cameras(tmp_path):
 def test_the_split_and_names(tmp_path):
     """LLFF's rule over the views sorted by name (the files list them in reverse)."""
     root = colmap_folder(tmp_path, object_capture())
-    train, test = load_colmap(root), load_colmap(root, split="test")
+    train = load_colmap(root, scene_model="object")
+    test = load_colmap(root, split="test", scene_model="object")
     assert test.names == ["frame_000", "frame_008"]
     assert train.names == [f"frame_{i:03d}" for i in range(10) if i % 8]
     np.testing.assert_allclose(test.images[1], 90 / 255, atol=1e-6)  # view 8's grey
@@ -258,7 +259,7 @@ def test_depth_bounds_from_the_observed_points(tmp_path):
     random 70 % of the cloud, so all points would give other numbers); the object scene's
     near/far are 0.9 × the least near and 1.1 × the largest far."""
     capture = object_capture()
-    scene = load_colmap(colmap_folder(tmp_path, capture, "txt"), split="all")
+    scene = load_colmap(colmap_folder(tmp_path, capture, "txt"), split="all", scene_model="object")
     expected = np.array([np.percentile(capture.depths(i), [1, 99]) for i in range(10)])
     np.testing.assert_allclose(scene.depth_bounds, expected, rtol=1e-5)
     assert scene.near == pytest.approx(0.9 * expected[:, 0].min(), rel=1e-6)
@@ -288,7 +289,11 @@ def test_forward_capture_gets_the_forward_scene_model(tmp_path):
     assert scene.scene_model.kind == FORWARD and (scene.near, scene.far) == (0.0, 1.0)
     np.testing.assert_allclose(pose_to_data_frame(scene.poses, scene.data_from_world),
                                capture.poses, atol=1e-5)
-    object_scene = load_colmap(colmap_folder(tmp_path / "object", object_capture()))
+    # cameras around an object whose views show no uniform background: a place, unbounded
+    # (its flat grey views are not the black background); asked for, an object in its box
+    root = colmap_folder(tmp_path / "object", object_capture())
+    assert load_colmap(root).scene_model.kind == "unbounded"
+    object_scene = load_colmap(root, scene_model="object")
     assert object_scene.scene_model is None and object_scene.bounds is None
 
 

@@ -1,6 +1,6 @@
 """The browser viewer (viewer/site.py, viewer/web/) in Debian's headless Chromium: the page's
-refined frames against `nerf-view --headless` of the same cameras, for a course model and a
-forward-facing fast model with occupancy skipping; a screenshot of the page; file:// and bad
+refined frames against `nerf-view --headless` of the same cameras, for a course model, a
+forward-facing fast model and an unbounded (contracted) one with occupancy skipping; a screenshot of the page; file:// and bad
 input. Skips with the reason where Chromium, playwright or onnxruntime-web is missing."""
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ from export.format.runtime import open_model
 from export.format.scene_model import forward_scene_model
 from export.onnx_export import export_checkpoint
 from tests.viewer.test_forward_scene import slab_field
+from tests.viewer.test_unbounded_scene import render_config as unbounded_render_config
+from tests.viewer.test_unbounded_scene import shell_field, unbounded_cameras
 from train.checkpoint import save_checkpoint
 from train.models import NerfConfig, NerfMLP
 from train.procedural import procedural_intrinsics, procedural_poses
@@ -60,6 +62,20 @@ def course_model(folder: Path) -> Path:
     return folder / "course.onnx"
 
 
+def unbounded_model(folder: Path) -> Path:
+    """A random fast field over the contracted cube, hollowed (tests/viewer/
+    test_unbounded_scene.py), with a data frame that is not the model's."""
+    poses, K = unbounded_cameras()
+    config = unbounded_render_config(poses, K)
+    data_from_world = np.diag([3.0, 3.0, 3.0, 1.0])
+    data_from_world[:3, 3] = [1.0, 2.0, -0.5]
+    config["data_from_world"] = data_from_world.tolist()
+    save_checkpoint(folder / "unbounded.pt", kind="fast", model=shell_field(),
+                    render_config=config, iteration=0)
+    export_checkpoint(folder / "unbounded.pt", folder / "unbounded.onnx")
+    return folder / "unbounded.onnx"
+
+
 def forward_model(folder: Path) -> Path:
     """A random fast field over a forward-facing capture's NDC box, its occupancy carved to a
     slab (skipping has work to do), with a data frame that is not the model's."""
@@ -94,7 +110,8 @@ def browser():
 def sites(tmp_path_factory):
     """Both models, their sites, one server for the folder holding both."""
     folder = tmp_path_factory.mktemp("web")
-    models = {"course": course_model(folder), "forward": forward_model(folder)}
+    models = {"course": course_model(folder), "forward": forward_model(folder),
+              "unbounded": unbounded_model(folder)}
     root = folder / "sites"
     root.mkdir()
     for name, model in models.items():
@@ -131,7 +148,7 @@ def cameras(metadata) -> list[tuple[np.ndarray, np.ndarray, int, int]]:
             (pose_to_data_frame(poses[1], T), to_file_intrinsics(other), W + 6, H - 2)]
 
 
-@pytest.mark.parametrize("name", ["course", "forward"])
+@pytest.mark.parametrize("name", ["course", "forward", "unbounded"])
 def test_the_page_renders_what_the_headless_viewer_renders(browser, sites, name):
     models, _, url = sites
     model = open_model(models[name])
@@ -153,7 +170,7 @@ def test_the_page_renders_what_the_headless_viewer_renders(browser, sites, name)
             np.testing.assert_allclose(page_rgb, native, atol=2, rtol=0)
             # the same samples skipped: the page evaluates exactly what the native viewer does
             np.testing.assert_allclose(result["samples"], frame.evaluated_per_pixel, rtol=1e-9)
-            if name == "forward":
+            if name in ("forward", "unbounded"):
                 assert result["samples"] < 0.9 * model.metadata["n_samples"]
     assert not errors, errors
     page.close()

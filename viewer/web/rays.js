@@ -26,12 +26,29 @@ export function cameraRays(H, W, K, c2w) {
   return { origins, directions };
 }
 
-// t_i = i · bin + near in float32 (viewer/rays.py stratified_depths).
-export function sampleDepths(n, near, far) {
-  const bin = f((far - near) / n);
+// t_i = i · bin + near in float32 (SceneModel.sample_depths); an unbounded scene's uniform in
+// s = g(t) (t up to 1, 2 − 1/t beyond) in float64, then t = g⁻¹(s) rounded.
+export function sampleDepths(n, near, far, model = { kind: "object" }) {
   const depths = new Float32Array(n);
+  if (model.kind === "unbounded") {
+    const g = (t) => (t <= 1.0 ? t : 2.0 - 1.0 / t);
+    const sNear = g(near), bin = (g(far) - sNear) / n;
+    for (let i = 0; i < n; i++) {
+      const s = sNear + i * bin;
+      depths[i] = f(s <= 1.0 ? s : 1.0 / (2.0 - s));
+    }
+    return depths;
+  }
+  const bin = f((far - near) / n);
   for (let i = 0; i < n; i++) depths[i] = f(f(i * bin) + f(near));
   return depths;
+}
+
+// mip-NeRF 360's contraction with the L∞ norm (export/format/scene_model.py contract): the
+// factor a float32 point is multiplied by in float64, at its L∞ norm r.
+function contractionScale(r) {
+  if (r <= 1.0) return 1.0;
+  return (2.0 - 1.0 / r) / r;
 }
 
 const MIN_FORWARD_DZ = 1e-6;
@@ -101,8 +118,9 @@ export class OccupancyGrid {
 }
 
 // The samples of rays first..first+count that the network evaluates: every sample (no grid) or
-// those in occupied cells. Returns {points, dirs [k·3], slot [k] (ray·N + sample index)}.
-export function chunkSamples(rays, first, count, depths, grid) {
+// those in occupied cells; an unbounded scene's points contracted first (contracted = true).
+// Returns {points, dirs [k·3], slot [k] (ray·N + sample index)}.
+export function chunkSamples(rays, first, count, depths, grid, contracted = false) {
   const N = depths.length;
   const { origins, directions, seen } = rays;
   let capacity = grid ? 1024 : count * N;
@@ -115,7 +133,11 @@ export function chunkSamples(rays, first, count, depths, grid) {
     const [d0, d1, d2] = [directions[3 * r], directions[3 * r + 1], directions[3 * r + 2]];
     for (let i = 0; i < N; i++) {
       const t = depths[i];
-      const x = f(o0 + f(t * d0)), y = f(o1 + f(t * d1)), z = f(o2 + f(t * d2));
+      let x = f(o0 + f(t * d0)), y = f(o1 + f(t * d1)), z = f(o2 + f(t * d2));
+      if (contracted) {
+        const scale = contractionScale(Math.max(Math.abs(x), Math.abs(y), Math.abs(z)));
+        x = f(x * scale); y = f(y * scale); z = f(z * scale);
+      }
       if (grid && !grid.occupied(x, y, z)) continue;
       if (k === capacity) {
         capacity *= 2;

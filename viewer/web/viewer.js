@@ -36,7 +36,8 @@ class Viewer {
     this.scene = scene;
     this.session = session;
     this.compositor = compositor;
-    this.depths = sampleDepths(scene.n_samples, scene.near, scene.far);
+    this.depths = sampleDepths(scene.n_samples, scene.near, scene.far, scene.scene_model);
+    this.contracted = scene.scene_model.kind === "unbounded";
     this.grid = scene.occupancy ? new OccupancyGrid(scene.occupancy) : null;
     this.camera = new OrbitCamera(scene.orbit);
     this.generation = 0;  // a camera change cancels the window's frame in flight
@@ -83,7 +84,8 @@ class Viewer {
     const lap = (stage) => { const now = performance.now(); times[stage] += now - clock; clock = now; };
     for (let row = 0; row < height; row += rows) {
       const count = Math.min(rows, height - row);
-      const samples = chunkSamples(rays, row * width, count * width, this.depths, this.grid);
+      const samples = chunkSamples(rays, row * width, count * width, this.depths, this.grid,
+        this.contracted);
       lap("samples");
       const size = count * width * N * 4;
       if (!this.band || this.band.length < size) this.band = new Float32Array(size);
