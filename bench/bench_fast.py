@@ -309,7 +309,8 @@ def _grid_rows(label, onnx_model, thresholds, scene, views, exact, args) -> list
         else:
             grid = refine_occupancy(base, own, onnx_model.metadata, sigma_delta=threshold)
         with HeadlessRenderer(onnx_model, RenderSettings(early_stop=args.early_stop)) as r:
-            r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid, args.early_stop)
+            r.pipeline.infer = SkippingInfer(base, r.pipeline.depths, grid, args.early_stop,
+                                             scene_model=r.pipeline.scene_model)
             r.render(scene.poses[views[0]], 16, 16)
             walls, deltas, agreement = [], [], []
             for v in views:

@@ -29,9 +29,12 @@ Conventions, converted once here:
 The rule (`is_forward_facing`): a capture is forward-facing when every camera's viewing
 direction lies within FORWARD_MAX_ANGLE of their mean direction; it becomes the `forward`
 scene model (`train.llff.forward_scene`: normalised frame, NDC of the first view's camera,
-whatever the split, so that every split shares one model). Otherwise it is a 360°
-capture around an object: no warp, poses in the model's own frame, near = 0.9 · min near,
-far = 1.1 · max far of the bounds, and `Scene.scene_bounds`' sphere from the cameras.
+whatever the split, so that every split shares one model). Otherwise it is a 360° capture:
+of a place (views without a uniform background) the `unbounded` scene model
+(`train.llff.unbounded_scene`: normalised frame, contracted samples), of an object over a
+uniform background (or asked, `--scene object`) no warp, poses in the model's own frame, near =
+0.9 · min near, far = 1.1 · max far of the bounds, and `Scene.scene_bounds`' sphere from the
+cameras.
 
 Split: LLFF's protocol (`train.llff.llff_split`) over the views sorted by name: every 8th
 view from view 0 is `test`, the rest `train` (the default), `all` is every view.

@@ -438,7 +438,8 @@ def _start(scene: Scene, preset: ScenePreset, out_dir, holdout, device: torch.de
     run = _Run(scene=scene, test_idx=test_idx, out_dir=out_dir,
                render_config=render_config_for(scene, preset, train_idx, test_idx))
     _, model = make_model(preset, scene, train_idx)
-    if preset.kind == "fast":
+    if preset.kind == "fast" and not (scene.scene_model and scene.scene_model.warped):
+        # (a warped scene's occupancy cells are no world points the cameras can project)
         carved = carve_occupancy(model, scene.images[train_idx], scene.poses[train_idx],
                                  scene.camera(train_idx), scene.background,
                                  alpha=_alpha(scene, train_idx))

@@ -56,7 +56,8 @@ class ScenePreset:
     occupancy_warmup: int = 256
     """...after this many iterations (until then only the visual hull prunes)."""
     occupancy_alpha: float = 0.01
-    """A cell stays occupied while σ·δ (δ = (far − near)/n_samples) exceeds this."""
+    """A cell stays occupied while σ·δ (δ = (far − near)/n_samples; an unbounded scene's
+    in the world at the cell, `train.scene_model.occupancy_threshold`) exceeds this."""
     prune_below: float | None = None
     """Fast field: skip training samples whose transmittance is below this (early ray
     termination found by a density-only pass); None evaluates every occupied sample."""

@@ -35,8 +35,8 @@ def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15
     integers. Returns a RenderResult of [H, W, ...] maps. The handout MLP goes through
     `one_forward_pass`; the fast field through `render_rays` (occupancy skipping, exact:
     skipped samples are the ones its occupancy grid rules out). chunk: samples per call.
-    scene_model: how rays are warped before sampling (`train.scene_model`; None: not at all);
-    near and far are then the warped space's. prune_below: the fast field skips samples whose
+    scene_model: how rays and samples are warped (`train.scene_model`; None: not at all);
+    near and far are then its `sample_range`'s. prune_below: the fast field skips samples whose
     transmittance is below this (`render_rays`; training's evaluations), None: exact.
     """
     model.eval()

@@ -541,8 +541,8 @@ class App:
             color, depth = self.shown.textures
             pipeline = self.pipeline
             self.display.draw(color, depth, "rgb" if self.model.is_image else self.mode,
-                              pipeline.near if pipeline else 0.0,
-                              pipeline.far if pipeline else 1.0, self.background)
+                              *(pipeline.depth_shown if pipeline else (0.0, 1.0)),
+                              self.background)
 
     def _draw(self) -> None:
         width, height = self.window_size

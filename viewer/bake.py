@@ -3,7 +3,7 @@ none (the course NeRF), a finer one for a model whose own grid is coarse (the fa
 
 The handout's MLP has no grid, and a 100×100 frame costs 640 000 network evaluations. Baking
 probes σ once per model on a G³ grid over the scene box (scene_center ± scene_radius from the
-metadata) and keeps the cells where any probe is non-negligible, dilated by one cell, then
+metadata; an unbounded model's contracted cube ±2) and keeps the cells where any probe is non-negligible, dilated by one cell, then
 refines that grid as below (2G)³; the viewer then evaluates only samples in those cells
 (viewer/skipping.py).
 

@@ -183,7 +183,7 @@ def render_view_file(model, out: Path, width=None, height=None, azimuth=None, el
     _check_memory(model, settings, height, width)
     with HeadlessRenderer(model, settings) as renderer:
         frame = renderer.render(pose, height, width)
-        picture = frame_picture(frame, view, renderer.pipeline.near, renderer.pipeline.far,
+        picture = frame_picture(frame, view, *renderer.pipeline.depth_shown,
                                 renderer.pipeline.background)
     write_png(out, picture)
     ms = frame.times.milliseconds()
@@ -286,8 +286,8 @@ def render_turntable(model, frames: int, out: Path, width=None, height=None, azi
     with HeadlessRenderer(model, settings) as renderer:
         for k in progress_bar(range(frames), desc="turntable", unit="frame", disable=not progress):
             frame = renderer.render(poses[k], height, width)
-            pictures.append(to_uint8(frame_picture(frame, view, renderer.pipeline.near,
-                                                   renderer.pipeline.far,
+            pictures.append(to_uint8(frame_picture(frame, view,
+                                                   *renderer.pipeline.depth_shown,
                                                    renderer.pipeline.background)))
     written = write_video(out, pictures, fps)
     print(f"{frames} frames at {width}×{height} -> {written}")
@@ -339,7 +339,7 @@ def render_camera_path(model, path, out: Path, views=("rgb",),
     with HeadlessRenderer(model, settings) as renderer, \
             (atomic_folder(out, stale=frame_names) if to_folder
              else contextlib.nullcontext()) as folder:
-        near, far = renderer.pipeline.near, renderer.pipeline.far
+        near, far = renderer.pipeline.depth_shown
         for i in progress_bar(range(len(path)), desc="camera path", unit="frame",
                       disable=not progress):
             frame = renderer.render(path.poses[i], height, width, path.intrinsics[i])

@@ -409,6 +409,11 @@ class ScenePipeline:
         return cls(model.metadata, network, settings.samples, settings.block_samples,
                    model_occupancy(model, network, settings, log), settings.early_stop)
 
+    @property
+    def depth_shown(self) -> tuple[float, float]:
+        """(depth shown black, depth shown white) in depth views (`depth_image`)."""
+        return self.scene_model.depth_display_range(self.near, self.far)
+
     def intrinsics(self, height: int, width: int) -> np.ndarray:
         """K [3, 3] for a render of height × width (`view_intrinsics` of the training camera)."""
         return view_intrinsics(self.K, self.train_hw, (height, width))

@@ -126,7 +126,8 @@ class SkippingInfer:
 
     def infer_rays(self, origins: np.ndarray, directions: np.ndarray, times=None,
                    view_directions=None):
-        """The same as `self(sample_points(origins, directions, depths), ...)`, for whole rays:
+        """The same as `self(sample_points(origins, directions, depths), ...)` (an unbounded
+        scene's points contracted: `SceneModel.warp_samples`), for whole rays:
         origins, directions [n_rays, 3] -> rgb [n_rays·N, 3], sigma [n_rays·N]
         (`infer_packed` scattered into the dense layout)."""
         return self.infer_packed(origins, directions, times, view_directions).dense(

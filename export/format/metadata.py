@@ -34,10 +34,10 @@ Keys:
     data_from_world   scene   [4][4] similarity from the model's world frame to the data file's
                               (the loader's scale and offset undone; default the identity):
                               `conventions.to_data_frame`
-    scene_model       scene   how rays are warped before sampling: {"kind": "object"} or
-                              {"kind": "forward", "ndc_scale", "near_plane"}
-                              (export/format/scene_model.py; absent: object); near, far are
-                              then the warped space's
+    scene_model       scene   how rays and samples are warped: {"kind": "object"},
+                              {"kind": "forward", "ndc_scale", "near_plane"} (near, far then
+                              the NDC rays') or {"kind": "unbounded"} (samples contracted)
+                              (export/format/scene_model.py; absent: object)
     image_size        image   [H, W]
     psnr              image   metrics["psnr"] in dB, or null
 """

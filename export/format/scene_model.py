@@ -2,11 +2,12 @@
 is `train/scene_model.py`; tests tie the two).
 
 A scene model is data, named in a checkpoint's render_config and the ONNX metadata
-(`scene_model`), and applied at one place: to the rays, right after they are built from a
-camera, before any sample is placed (training, the torch reference renderer, the viewer's
-pipeline, its skipping and bake). Everything downstream (stratified depths t ∈ [near, far],
-points o + t·d, the occupancy grid, the fast field's box, the compositor's δ) works in the
-warped space unchanged, and the network sees each ray's world direction (`view_directions`):
+(`scene_model`), and applied in two places (training, the torch reference renderer, the
+viewer's pipeline, its skipping and bake, the web page): to the rays, right after they are
+built from a camera (`warp_rays`: forward), and to the samples placed on them
+(`sample_depths`, `warp_samples`: unbounded). Everything downstream (points o + t·d, the
+occupancy grid, the fast field's box, the compositor's δ = t_{i+1} − t_i) works in the warped
+space unchanged, and the network sees each ray's world direction (`view_directions`):
 
     object   no warp: an object in a box (the visual hull's scenes). Rays are the camera's.
     forward  forward-facing captures (LLFF): normalised device coordinates of a reference
@@ -76,6 +77,9 @@ UNBOUNDED_NEAR = 0.05
 camera is at distance 1 from the origin): nerfstudio's near for its real captures."""
 UNBOUNDED_FAR = 1000.0
 """... and its farthest; the last sample's δ is LAST_DELTA, so what lies beyond is in it."""
+UNBOUNDED_DEPTH_SHOWN = 4.0
+"""The depth shown white in an unbounded scene's depth views: twice the farthest camera's
+distance from the centre (a room around the cameras is within it)."""
 UNBOUNDED_CENTER = (0.0, 0.0, 0.0)
 UNBOUNDED_RADIUS = 2.0
 """The contracted space is the cube of this half side about the origin: the grids' box."""
@@ -140,10 +144,16 @@ class SceneModel:
 
     @property
     def sample_range(self) -> tuple[float, float] | None:
-        """(near, far) of the samples in warped space; None: the scene's own depth bounds."""
+        """(near, far) of the samples: t along the warped rays (forward: [0, 1]; unbounded:
+        along the world rays, UNBOUNDED_NEAR to UNBOUNDED_FAR); None: the scene's own bounds."""
         if self.kind == FORWARD:
             return 0.0, 1.0
         return (UNBOUNDED_NEAR, UNBOUNDED_FAR) if self.kind == UNBOUNDED else None
+
+    def depth_display_range(self, near: float, far: float) -> tuple[float, float]:
+        """The depths shown black and white in depth views: near to far, but for an unbounded
+        scene near to UNBOUNDED_DEPTH_SHOWN (its far is 1000: every depth would look black)."""
+        return (near, min(far, UNBOUNDED_DEPTH_SHOWN)) if self.contracted else (near, far)
 
     @property
     def contracted(self) -> bool:
@@ -301,7 +311,8 @@ def unbounded_normalisation(poses) -> tuple[np.ndarray, float]:
     poses: [N, 4, 4] camera-to-world in the data file's frame, OpenCV axes. The rule: the
     origin at the point nearest to every camera's optical axis in the least-squares sense
     (where a 360° capture looks; nerf-pytorch's spherify does the same), or the mean camera
-    centre when that point is behind the cameras on average (they look outward); +z along the
+    centre when the axes are nearly parallel (the smallest eigenvalue of Σ(I − aaᵀ) under
+    1e-3 per camera) or that point is behind the cameras on average (they look outward); +z along the
     cameras' mean up (−y), +x along the first camera's right made orthogonal to it, y = z × x;
     then every length × scale with scale = 1 / the farthest camera's distance from the origin,
     so the cameras lie in the unit ball and the contraction's unit cube holds them."""
@@ -310,13 +321,12 @@ def unbounded_normalisation(poses) -> tuple[np.ndarray, float]:
     axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
     projectors = np.eye(3) - axes[:, :, None] * axes[:, None, :]
     centre = centres.mean(axis=0)
-    try:
-        focus = np.linalg.solve(projectors.sum(axis=0),
-                                np.einsum("nij,nj->i", projectors, centres))
+    system = projectors.sum(axis=0)
+    # axes (nearly) parallel: no point is nearest to them all (its solve would fly off)
+    if np.linalg.eigvalsh(system)[0] > 1e-3 * len(poses):
+        focus = np.linalg.solve(system, np.einsum("nij,nj->i", projectors, centres))
         if np.mean(np.einsum("ni,ni->n", focus - centres, axes)) > 0:
             centre = focus
-    except np.linalg.LinAlgError:  # every axis parallel: no point nearest to them all
-        pass
     up = -poses[:, :3, 1].mean(axis=0)
     if not np.linalg.norm(up) > 1e-9:
         raise UserError("an unbounded scene needs cameras whose up directions agree on average")

@@ -161,3 +161,42 @@ def test_the_scene_model_names_itself_in_files():
     directions = np.eye(3, dtype=np.float32)
     o, d, seen = MODEL.warp_rays(origins, directions)  # rays stay the world's
     assert o is not None and np.array_equal(d, directions) and np.array_equal(seen, directions)
+
+
+def test_masks_on_a_warped_scene_do_not_carve_its_cells_as_world_points(tmp_path, capsys):
+    """The visual hull projects occupancy cells through the cameras as world points: an
+    unbounded (contracted) scene's are not, so with masks its grid must not be carved (it
+    was: every cell outside the cameras' frusta in world terms was cleared for good)."""
+    from PIL import Image
+
+    from train import cli as train_cli
+    from train.checkpoint import load_checkpoint
+
+    path = room_transforms(tmp_path / "room", views=9, width=32, height=24)
+    masks = tmp_path / "masks" / "images"
+    masks.mkdir(parents=True)
+    for i in range(9):
+        mask = np.full((24, 32), 255, np.uint8)
+        mask[:, :4] = 0  # a strip of every view masked out: alpha, so the hull would carve
+        Image.fromarray(mask).save(masks / f"view_{i:02d}.png")
+    run = tmp_path / "run"
+    assert train_cli.main(["scene", str(path), "--scene", "unbounded", "--masks",
+                           str(tmp_path / "masks"), "--preset", "fast", "--iterations", "2",
+                           "--eval-every", "2", "--samples", "16", "--out", str(run),
+                           "--quiet"]) == 0
+    assert "visual hull" not in capsys.readouterr().out
+    occupancy = load_checkpoint(run / "checkpoint.pt")["state_dict"]["occupancy"]
+    assert bool(occupancy.all())  # nothing carved before the first density update (step 64)
+
+
+def test_cameras_that_look_one_way_are_centred_on_their_mean():
+    """Nearly parallel optical axes meet nowhere (a least-squares point would fly off and squash
+    the scale): the origin is then the cameras' mean centre."""
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, 0, 3] = np.linspace(-1.0, 1.0, 5)  # side by side, all looking down +z
+    c, s = np.cos(1e-4), np.sin(1e-4)
+    poses[4, :3, :3] = [[c, 0, -s], [0, 1, 0], [s, 0, c]]  # one a hair inwards: they would
+    # "meet" 2e4 ahead, and that point would be the centre
+    world_from_data, scale = unbounded_normalisation(poses)
+    assert scale == pytest.approx(1.0)  # the farthest camera at 1 from the mean centre
+    np.testing.assert_allclose(world_from_data[:3, 3], 0.0, atol=1e-12)

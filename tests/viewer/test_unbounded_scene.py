@@ -152,3 +152,15 @@ def test_a_360_capture_trains_exports_scores_and_renders_from_its_cameras(tmp_pa
                           "--out", str(tmp_path / "views.npz")]) == 0
     mean = re.search(r"mean PSNR ([\d.]+) dB", capsys.readouterr().out)
     assert mean and float(mean.group(1)) == pytest.approx(scores["onnx"]["psnr"], abs=0.01)
+
+
+def test_depth_views_show_the_room_not_black(unbounded_model):
+    """An unbounded model's far is 1000: depth views map near .. 4 (twice the cameras'
+    distance) to black .. white instead, so the depths of a room are visible."""
+    from viewer.pipeline import ScenePipeline, depth_image
+
+    model = open_model(unbounded_model["onnx"])
+    pipeline = ScenePipeline(model.metadata, lambda p, d: (np.zeros_like(p), np.zeros(len(p))))
+    assert pipeline.depth_shown == (UNBOUNDED_NEAR, 4.0)
+    grey = depth_image(np.array([[0.5, 2.0, 50.0]]), *pipeline.depth_shown)[..., 0]
+    assert 0.1 < grey[0, 0] < grey[0, 1] < 0.9 and grey[0, 2] == 1.0
