@@ -59,6 +59,29 @@ def train_with_snapshots(args: list[str], checkpoint: Path, snapshots: Path) -> 
         raise SystemExit(f"training failed with exit code {process.returncode}")
 
 
+def snapshot_curve(folder: Path, snapshot_every: float, score) -> list:
+    """[(seconds, iteration, test PSNR, test SSIM)] of the run in `folder`: each snapshot
+    `train_with_snapshots` kept (not the untrained model, the same weights again or a save
+    soon after one), then the final checkpoint; score(checkpoint, out folder) -> metrics.
+    Written to folder/test_curve.json; the final checkpoint's metrics are the last scored
+    into folder/eval_test."""
+    curve = []
+    for snapshot in sorted((folder / "snapshots").glob("checkpoint_*.pt")):
+        payload = torch.load(snapshot, map_location="cpu", weights_only=False)
+        seconds, iteration = float(payload["metrics"].get("seconds", 0.0)), payload["iteration"]
+        if iteration == 0 or (curve and (iteration == curve[-1][1]
+                                         or seconds - curve[-1][0] < 0.9 * snapshot_every)):
+            continue
+        result = score(snapshot, folder / "eval_snapshots" / snapshot.stem)
+        curve.append((seconds, iteration, result["psnr"], result["ssim"]))
+    metrics = json.loads((folder / "metrics.json").read_text())
+    result = score(folder / "checkpoint.pt", folder / "eval_test")
+    curve.append((float(metrics["seconds"]), metrics["iterations"], result["psnr"],
+                  result["ssim"]))
+    (folder / "test_curve.json").write_text(json.dumps(curve))
+    return curve
+
+
 def score(checkpoint: Path, size: int, background: str, out: Path) -> dict:
     run_python(["-m", "train", "eval", str(checkpoint), str(DATA), "--split", "test", "--size",
                 str(size), "--background", background, "--out", str(out), "--quiet"])

@@ -29,9 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import torch  # noqa: E402
-
-from bench.bench_protocol import train_with_snapshots  # noqa: E402
+from bench.bench_protocol import snapshot_curve, train_with_snapshots  # noqa: E402
 from bench.common import machine, plot_curves, run_python, show_defaults, table  # noqa: E402
 from train.room import room_transforms  # noqa: E402
 
@@ -68,19 +66,9 @@ def one(data: Path, scene: str, budget: float, overwrite: bool, snapshot_every: 
         folder / "checkpoint.pt", folder / "snapshots")
     wall = time.perf_counter() - start
     metrics = json.loads((folder / "metrics.json").read_text())
-    curve = []
-    for snapshot in sorted((folder / "snapshots").glob("checkpoint_*.pt")):
-        payload = torch.load(snapshot, map_location="cpu", weights_only=False)
-        seconds, iteration = float(payload["metrics"].get("seconds", 0.0)), payload["iteration"]
-        if iteration == 0 or (curve and (iteration == curve[-1][1]
-                                         or seconds - curve[-1][0] < 0.9 * snapshot_every)):
-            continue  # the untrained model, the same weights again, or a save soon after one
-        result = score(snapshot, data, folder / "eval_snapshots" / snapshot.stem)
-        curve.append((seconds, iteration, result["psnr"], result["ssim"]))
-    result = score(folder / "checkpoint.pt", data, folder / "eval_test")
-    curve.append((float(metrics["seconds"]), metrics["iterations"], result["psnr"],
-                  result["ssim"]))
-    (folder / "test_curve.json").write_text(json.dumps(curve))
+    curve = snapshot_curve(folder, snapshot_every,
+                           lambda checkpoint, out: score(checkpoint, data, out))
+    result = json.loads((folder / "eval_test" / "metrics.json").read_text())
     row = [scene, f"{budget:g} s", metrics.get("iterations", "?"), round(wall),
            f"{100 * (wall / budget - 1):+.1f}%", len(result["per_view"]), result["psnr"],
            result["ssim"]]

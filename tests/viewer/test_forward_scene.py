@@ -124,12 +124,9 @@ def test_an_llff_folder_trains_exports_scores_and_renders_from_its_cameras(tmp_p
     split (the same scores), and the cameras.npz eval writes, in the capture's own frame,
     rendered by `nerf-view --headless --poses` to the same PSNR."""
     import json
-    import re
 
-    from export import cli as export_cli
     from tests.train.test_llff import write_llff
     from train import cli as train_cli
-    from viewer import cli as view_cli
 
     root, _ = write_llff(tmp_path / "capture", n_views=10, factors=(2,))
     run = tmp_path / "run"
@@ -140,10 +137,25 @@ def test_an_llff_folder_trains_exports_scores_and_renders_from_its_cameras(tmp_p
     assert "scene model forward" in printed
     checkpoint = json.loads((run / "metrics.json").read_text())
     assert checkpoint["holdout"] == [4]  # one of the 8 training views: the middle one
+    exported_scores_agree(run, root, tmp_path, capsys, ["--downscale", "2"])
+
+
+def exported_scores_agree(run: Path, data: Path, tmp_path: Path, capsys, eval_args=()):
+    """After training into `run`: `nerf-export`, `nerf-train eval` of the checkpoint and of
+    the ONNX file on the test split (2 views: 0 and 8) score the same, and the cameras.npz
+    eval writes, in the capture's own frame, rendered by `nerf-view --headless --poses`
+    score the same PSNR."""
+    import json
+    import re
+
+    from export import cli as export_cli
+    from train import cli as train_cli
+    from viewer import cli as view_cli
+
     assert export_cli.main([str(run / "checkpoint.pt"), "-o", str(run / "model.onnx")]) == 0
     scores = {}
     for name, model in (("pt", run / "checkpoint.pt"), ("onnx", run / "model.onnx")):
-        assert train_cli.main(["eval", str(model), str(root), "--downscale", "2", "--out",
+        assert train_cli.main(["eval", str(model), str(data), *eval_args, "--out",
                                str(tmp_path / f"eval_{name}"), "--quiet"]) == 0
         scores[name] = json.loads((tmp_path / f"eval_{name}" / "metrics.json").read_text())
     assert scores["pt"]["split"] == "test" and len(scores["pt"]["per_view"]) == 2  # 0, 8

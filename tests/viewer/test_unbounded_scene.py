@@ -5,9 +5,6 @@ agree; a 360° capture trains, exports, scores and renders end to end; the windo
 
 from __future__ import annotations
 
-import json
-import re
-
 import numpy as np
 import pytest
 import torch
@@ -127,10 +124,9 @@ def test_a_360_capture_trains_exports_scores_and_renders_from_its_cameras(tmp_pa
     `nerf-train scene` picks the unbounded model, `nerf-export`, `nerf-train eval` of the
     checkpoint and of the ONNX file agree, and the cameras.npz eval writes (the file's own
     frame) rendered by `nerf-view --headless --poses` score the same."""
-    from export import cli as export_cli
+    from tests.viewer.test_forward_scene import exported_scores_agree
     from train import cli as train_cli
     from train.room import room_transforms
-    from viewer import cli as view_cli
 
     data = room_transforms(tmp_path / "room", views=9, width=32, height=24)
     run = tmp_path / "run"
@@ -138,20 +134,8 @@ def test_a_360_capture_trains_exports_scores_and_renders_from_its_cameras(tmp_pa
                            "--eval-every", "30", "--samples", "48", "--out", str(run),
                            "--quiet"]) == 0
     assert "scene model unbounded" in capsys.readouterr().out
-    assert export_cli.main([str(run / "checkpoint.pt"), "-o", str(run / "model.onnx")]) == 0
-    scores = {}
-    for name, model in (("pt", run / "checkpoint.pt"), ("onnx", run / "model.onnx")):
-        assert train_cli.main(["eval", str(model), str(data), "--out",
-                               str(tmp_path / f"eval_{name}"), "--quiet"]) == 0
-        scores[name] = json.loads((tmp_path / f"eval_{name}" / "metrics.json").read_text())
-    assert scores["pt"]["split"] == "test" and len(scores["pt"]["per_view"]) == 2  # 0, 8
-    assert scores["onnx"]["psnr"] == pytest.approx(scores["pt"]["psnr"], abs=0.01)
-    capsys.readouterr()
-    cameras = tmp_path / "eval_onnx" / "cameras.npz"
-    assert view_cli.main([str(run / "model.onnx"), "--headless", "--poses", str(cameras),
-                          "--out", str(tmp_path / "views.npz")]) == 0
-    mean = re.search(r"mean PSNR ([\d.]+) dB", capsys.readouterr().out)
-    assert mean and float(mean.group(1)) == pytest.approx(scores["onnx"]["psnr"], abs=0.01)
+    exported_scores_agree(run, data, tmp_path, capsys)
+
 
 
 def test_depth_views_show_the_room_not_black(unbounded_model):
