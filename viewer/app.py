@@ -498,7 +498,8 @@ class App:
                 texture.release()
         seconds = time.perf_counter() - job.submitted
         width, height = job.size
-        self.progressive.measured(width * height, max(job.times.total, 1e-6))
+        self.progressive.measured(width * height, max(job.times.total, 1e-6),
+                                  None if job.refine else seconds)
         self.frames += 1
         if self.path is not None:  # the path frame in the job's key (scene_target's state)
             self.path.shown(job.key[0][-1])  # moves a playing path on, if it is the one due

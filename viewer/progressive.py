@@ -37,6 +37,12 @@ class Progressive:
     def __init__(self, scale: float = 1.0):
         self.scale = float(np.clip(scale, MIN_SCALE, 1.0))
         self.pixels_per_second: float | None = None
+        """Of every frame's stages (what a refinement block is sized from)."""
+        self.moving_pixels_per_second: float | None = None
+        """Of the moving frames, from request to shown: a small frame pays the window's fixed
+        cost per frame (the worker hand-off, the lookups' setup, one onnxruntime call, the
+        draw) that a full-size frame spreads over many pixels, so sizing it from the full
+        frames' rate overshoots the budget (fern: 105–142 ms for an 80 ms budget)."""
 
     def full_size(self, window_size: tuple[int, int]) -> tuple[int, int]:
         w, h = window_size
@@ -44,10 +50,11 @@ class Progressive:
 
     def interactive_size(self, window_size: tuple[int, int]) -> tuple[int, int]:
         w, h = self.full_size(window_size)
-        if self.pixels_per_second is None:
+        rate = self.moving_pixels_per_second or self.pixels_per_second
+        if rate is None:
             factor = 0.25
         else:
-            factor = math.sqrt(self.pixels_per_second * INTERACTIVE_SECONDS / (w * h))
+            factor = math.sqrt(rate * INTERACTIVE_SECONDS / (w * h))
         factor = float(np.clip(factor, MIN_INTERACTIVE, 1.0))
         return max(1, round(w * factor)), max(1, round(h * factor))
 
@@ -65,12 +72,18 @@ class Progressive:
     def coarser(self) -> None:
         self.scale = max(MIN_SCALE, self.scale / SCALE_STEP)
 
-    def measured(self, pixels: int, seconds: float) -> None:
-        if seconds <= 0:
-            return
-        rate = pixels / seconds
-        previous = self.pixels_per_second
-        self.pixels_per_second = rate if previous is None else 0.5 * previous + 0.5 * rate
+    def measured(self, pixels: int, seconds: float, moving_seconds: float | None = None) -> None:
+        """A frame of `pixels` took `seconds` in its stages; moving_seconds: a moving frame's
+        time from request to shown (None: not a moving frame)."""
+        if seconds > 0:
+            self.pixels_per_second = _average(self.pixels_per_second, pixels / seconds)
+        if moving_seconds is not None and moving_seconds > 0:
+            self.moving_pixels_per_second = _average(self.moving_pixels_per_second,
+                                                     pixels / moving_seconds)
+
+
+def _average(previous: float | None, rate: float) -> float:
+    return rate if previous is None else 0.5 * previous + 0.5 * rate
 
 
 class Motion:

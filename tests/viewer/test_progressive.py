@@ -50,3 +50,15 @@ def test_motion_counts_a_drag_as_a_move_only_once_it_changes_the_view():
     assert motion.update("b", True, 12.0)  # held still mid-drag: still moving
     assert not motion.update("b", False, 12.0 + SETTLE_SECONDS)
     assert motion.moves == [10.0, 11.01] and motion.moved_at == 11.01
+
+
+def test_moving_frames_are_sized_from_what_moving_frames_took():
+    """A small frame pays a fixed cost per frame that a full-size one spreads thin: once a
+    moving frame has been measured (request to shown), the next is sized from its rate, not
+    from the refinements' faster one."""
+    policy = Progressive()
+    policy.measured(pixels=500_000, seconds=1.0)  # refinements: 500 k px/s -> 200² moving
+    assert policy.interactive_size((400, 400)) == (200, 200)
+    policy.measured(pixels=200 * 200, seconds=0.06, moving_seconds=0.32)  # it took 320 ms
+    assert policy.interactive_size((400, 400)) == (100, 100)  # 125 k px/s · 0.08 s = 100²
+    assert policy.pixels_per_second > 500_000  # the stages' rate still sizes refine blocks
