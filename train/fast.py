@@ -192,6 +192,12 @@ class FastField(nn.Module):
         return total
 
     # -- occupancy --------------------------------------------------------------------
+    def cell_centres(self) -> torch.Tensor:
+        """[G, G, G, 3] the centre of every occupancy cell, in the field's coordinates."""
+        G = self.config.occupancy_resolution
+        index = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1)
+        return ((index + 0.5) / G * 2.0 - 1.0) * self.half_extent + self.center
+
     def occupied(self, points: torch.Tensor) -> torch.Tensor:
         """bool [...] for world points [..., 3]: inside the box and in an occupied cell."""
         G = self.config.occupancy_resolution

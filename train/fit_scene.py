@@ -5,7 +5,7 @@ around it, small helpers resume a run and evaluate on the held-out views (the op
 its learning-rate schedule: `train.optim`). `scene_metrics` is the one place the metrics
 (metrics.json, checkpoint.pt) are built.
 
-Length (539 lines): the loop itself reads in one screen; the rest is the run's state (`_Run`:
+Length (~560 lines): the loop itself reads in one screen; the rest is the run's state (`_Run`:
 budget, held-out evaluations, checkpoints, its clock) and the outputs. `_Run` with the
 evaluation helpers is the piece to move to a module of its own; not done yet because its
 budget rules are tied to the loop's tests (tests/train/test_fit_scene.py) and deserve their own

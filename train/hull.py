@@ -60,8 +60,7 @@ def carve_occupancy(field: FastField, images, poses, intrinsics, background=(0.0
     N, H, W = foreground.shape
 
     G = field.config.occupancy_resolution
-    idx = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    centres = ((idx + 0.5) / G * 2.0 - 1.0) * field.half_extent + field.center  # [G³, 3]
+    centres = field.cell_centres().reshape(-1, 3)  # [G³, 3]
     keep = torch.ones(centres.shape[0], dtype=torch.bool)
     seen = torch.zeros(centres.shape[0], dtype=torch.int64)
     for view in range(N):

@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from export.format.scene_model import (FORWARD, MIN_FORWARD_DZ, OBJECT, UNBOUNDED,
-                                       UNBOUNDED_CENTER, UNBOUNDED_RADIUS, SceneModel)
+                                       UNBOUNDED_CENTER, UNBOUNDED_RADIUS, SceneModel,
+                                       to_sample_space)
 from train.rays import get_rays
 from train.sampling import stratified_sampling
 
@@ -53,10 +54,6 @@ def _from_sample_space(s: torch.Tensor) -> torch.Tensor:
     return torch.where(s <= 1.0, s, 1.0 / (2.0 - s.clamp_min(1.0)))
 
 
-def _to_sample_space(t: float) -> float:
-    return t if t <= 1.0 else 2.0 - 1.0 / t
-
-
 def sample_along_rays(scene_model: SceneModel | None, origins: torch.Tensor,
                       directions: torch.Tensor, near: float, far: float, n_samples: int,
                       perturb: bool = False, generator: torch.Generator | None = None
@@ -70,9 +67,9 @@ def sample_along_rays(scene_model: SceneModel | None, origins: torch.Tensor,
         points, depths = stratified_sampling(origins, directions, near, far, n_samples,
                                              perturb=perturb, generator=generator)
         return points, depths, depths
-    s_near, s_far = _to_sample_space(near), _to_sample_space(far)
+    s_near, s_far = float(to_sample_space(near)), float(to_sample_space(far))
     dtype, device = directions.dtype, directions.device
-    bin_width = (s_far - s_near) / n_samples
+    bin_width = scene_model.sample_spacing(n_samples, near, far)
     s = (s_near + torch.arange(n_samples, dtype=torch.float64, device=device) * bin_width
          ).expand(*directions.shape[:-1], n_samples)
     if perturb:
@@ -93,10 +90,7 @@ def occupancy_threshold(scene_model: SceneModel | None, field, alpha: float, nea
     spacing = (scene_model or SceneModel()).sample_spacing(n_samples, near, far)
     if scene_model is None or not scene_model.contracted:
         return alpha / spacing
-    G = field.config.occupancy_resolution
-    index = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1)
-    centres = ((index + 0.5) / G * 2.0 - 1.0) * field.half_extent + field.center
-    return alpha / (spacing * step_scale(centres))
+    return alpha / (spacing * step_scale(field.cell_centres()))
 
 
 def unbounded_box() -> tuple[tuple[float, float, float], tuple[float, float, float]]:

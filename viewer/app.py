@@ -9,7 +9,7 @@ reduced resolution; once it has been still for SETTLE_SECONDS the full resolutio
 (cancelled between blocks if the view moves again). The last complete frame stays on screen
 until the next one is done. `--script` input goes through the same handlers (viewer.script).
 
-Length (635 lines): everything here touches glfw or the GL context (window, callbacks, frame upload, draw,
+Length (~640 lines): everything here touches glfw or the GL context (window, callbacks, frame upload, draw,
 title); the pure parts already live in controls, progressive (frame sizes, Motion), worker and
 script, and every method is short. What is left would split only by cutting the App's state
 across files.
