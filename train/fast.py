@@ -129,7 +129,19 @@ class FastField(nn.Module):
         """World points [n, 3] -> grid coordinates in [-1, 1]³ (inside the box)."""
         return (points - self.center) / self.half_extent
 
-    def _features(self, x: torch.Tensor) -> torch.Tensor:
+    def _features(self, x: torch.Tensor, known: torch.Tensor | None = None) -> torch.Tensor:
+        """[n, features · levels] at x [n, 3] in [-1, 1]³. known: these features, looked up
+        already at x without grad (`density(…, with_features=True)`); training gives them
+        the grids' gradient all the same."""
+        lookup = self._lookup if known is None else (lambda x, grids: known)
+        if torch.is_grad_enabled() and not x.requires_grad and self.grids[0].requires_grad \
+                and not torch.compiler.is_exporting():
+            return _GridLookup.apply(x, lookup, *self.grids)
+        return lookup(x, tuple(self.grids))
+
+    @staticmethod
+    def _lookup(x: torch.Tensor, grids) -> torch.Tensor:
+        """[n, features · levels]: every grid's trilinear features at x [n, 3] in [-1, 1]³."""
         n = x.shape[0]
         # torch's CPU 3D grid_sample parallelises over the batch only: split the points into
         # one batch entry per thread (the grid is expanded, not copied). Export keeps batch 1.
@@ -140,23 +152,30 @@ class FastField(nn.Module):
         grid = x.reshape(parts, -1, 1, 1, 3)  # grid_sample wants [N, D, H, W, 3] positions
         feats = [F.grid_sample(g.expand(parts, -1, -1, -1, -1), grid, mode="bilinear",
                                padding_mode="border", align_corners=True)
-                 .transpose(0, 1).reshape(g.shape[1], -1) for g in self.grids]
+                 .transpose(0, 1).reshape(g.shape[1], -1) for g in grids]
         return torch.cat(feats, dim=0)[:, :n].transpose(0, 1)  # [n, features · levels]
 
-    def _density(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.density_net(self._features(x))
+    def _density(self, x: torch.Tensor, known: torch.Tensor | None = None):
+        """(σ [n], the colour network's geometry features [n, geo], the grid features)."""
+        features = self._features(x, known)
+        h = self.density_net(features)
         inside = (x.abs() <= 1.0).all(dim=-1).to(h.dtype)
         # exp with a clamp: a trunc_exp-like activation that exports as plain Exp
         sigma = torch.exp(torch.clamp(h[:, 0].float() - 1.0, max=15.0)) * inside
-        return sigma, h[:, 1:]
+        return sigma, h[:, 1:], features
 
-    def density(self, points: torch.Tensor) -> torch.Tensor:
-        """σ [n] at world points [n, 3]."""
-        return self._density(self.normalise(points))[0]
+    def density(self, points: torch.Tensor, with_features: bool = False):
+        """σ [n] at world points [n, 3]; with_features: (σ, the grid features there), which
+        `forward_raw` can take back for a subset of the points instead of looking them up
+        again (training's early-termination probe, then its full pass)."""
+        sigma, _, features = self._density(self.normalise(points))
+        return (sigma, features.detach()) if with_features else sigma
 
-    def forward_raw(self, points: torch.Tensor, directions: torch.Tensor):
+    def forward_raw(self, points: torch.Tensor, directions: torch.Tensor,
+                    features: torch.Tensor | None = None):
+        """(rgb [n, 3], σ [n]); features: the grid features at the points, if known."""
         x = self.normalise(points)
-        sigma, geo = self._density(x)
+        sigma, geo, _ = self._density(x, features)
         unit = directions / torch.linalg.vector_norm(directions, dim=-1, keepdim=True)
         h = torch.cat((geo, positional_encoding(unit, self.config.dir_frequencies).to(geo.dtype)),
                       dim=-1)
@@ -237,6 +256,58 @@ class FastField(nn.Module):
         return float(self.occupancy.float().mean())
 
 
+def corner_weights(x: torch.Tensor, shape) -> tuple[torch.Tensor, torch.Tensor]:
+    """(index [n, 8] into the D·H·W cells of a grid of `shape` (D, H, W), weight [n, 8]): the
+    corners grid_sample's trilinear lookup (align_corners, border padding; x → W, y → H,
+    z → D) blends at points x [n, 3] in [-1, 1]³, and how much of each; corner k is the
+    offset (k & 1, k >> 1 & 1, k >> 2) along (x, y, z)."""
+    D, H, W = shape
+    size = x.new_tensor([W, H, D])
+    u = torch.minimum(((x + 1) / 2 * (size - 1)).clamp(min=0), size - 1)
+    base = torch.minimum(u.floor(), (size - 2).clamp(min=0))
+    frac = u - base
+    per_axis = torch.stack((1 - frac, frac), dim=-1)  # [n, 3 (x, y, z), 2 (offset 0, 1)]
+    weight = (per_axis[:, 2, :, None, None] * per_axis[:, 1, None, :, None]
+              * per_axis[:, 0, None, None, :]).reshape(-1, 8)
+    cell = base.long()
+    offsets = torch.tensor([dz * H * W + dy * W + dx
+                            for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
+    return ((cell[:, 2] * H + cell[:, 1]) * W + cell[:, 0])[:, None] + offsets, weight
+
+
+class _GridLookup(torch.autograd.Function):
+    """FastField's feature lookup in training: grid_sample's values, and each grid's gradient
+    scattered into the 8 corners of every point's cell (points carry none).
+
+    grid_sample's own backward over the per-thread expanded grids zero-fills one whole grid
+    gradient per thread, then sums them: on fern that was a third of a training step
+    (BENCHMARKS.md, "Session 15"). The scatter touches only the cells the batch reached.
+    """
+
+    @staticmethod
+    def forward(ctx, x, lookup, *grids):
+        ctx.save_for_backward(x)
+        ctx.shapes = [g.shape for g in grids]
+        return lookup(x, grids)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        grads, column = [], 0
+        for shape in ctx.shapes:
+            features = shape[1]
+            index, weight = corner_weights(x, shape[-3:])
+            index = index.reshape(-1)
+            grid_grad = torch.zeros(features, shape[-3:].numel(), dtype=grad.dtype,
+                                    device=grad.device)
+            for f in range(features):
+                grid_grad[f].scatter_add_(0, index, (weight * grad[:, column + f, None])
+                                          .reshape(-1))
+            grads.append(grid_grad.reshape(shape))
+            column += features
+        return (None, None, *grads)
+
+
 def _exclusive_transmittance(tau, is_last, ray_index, n_rays):
     """T_i = exp(−Σ_{j<i} τ_j) within each ray, for packed samples sorted by ray.
 
@@ -293,15 +364,22 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
         # early ray termination for training: a cheap density-only pass without grad finds
         # the samples hidden behind the surface (T < prune_below); they would add less than
         # prune_below to the colour, so only the rest go through the full field with grad.
+        # The full pass takes the probe's grid features back rather than looking them up again.
         with torch.no_grad(), ctx:
-            sigma_probe = torch.relu(field.density(points[ray_index, sample_index]).float())
+            sigma_probe, features = field.density(points[ray_index, sample_index],
+                                                  with_features=True)
+            sigma_probe = torch.relu(sigma_probe.float())
         visible = _exclusive_transmittance(sigma_probe * deltas, is_last, ray_index,
                                            n_rays) >= prune_below
         ray_index, sample_index = ray_index[visible], sample_index[visible]
         t, deltas, is_last = t[visible], deltas[visible], is_last[visible]
+        features = None if features is None else features[visible]
+    else:
+        features = None
     with ctx:
         seen = directions if view_directions is None else view_directions
-        rgb, sigma = field.forward_raw(points[ray_index, sample_index], seen[ray_index])
+        rgb, sigma = field.forward_raw(points[ray_index, sample_index], seen[ray_index],
+                                       features=features)
     rgb, sigma = rgb.float(), torch.relu(sigma.float())
     tau = sigma * deltas
     alpha = 1.0 - torch.exp(-tau)

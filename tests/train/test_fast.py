@@ -13,10 +13,11 @@ class SphereField(FastField):
     """Known geometry: σ = 40 inside a ball of radius 0.3 around (0.1, 0, 0), exactly 0 outside;
     colour varies with position and direction."""
 
-    def density(self, points):
-        return 40.0 * ((points - torch.tensor([0.1, 0.0, 0.0])).norm(dim=-1) < 0.3).float()
+    def density(self, points, with_features=False):
+        sigma = 40.0 * ((points - torch.tensor([0.1, 0.0, 0.0])).norm(dim=-1) < 0.3).float()
+        return (sigma, None) if with_features else sigma
 
-    def forward_raw(self, points, directions):
+    def forward_raw(self, points, directions, features=None):
         unit = directions / directions.norm(dim=-1, keepdim=True)
         rgb = torch.sigmoid(torch.cat((points[:, :2] * 3, unit[:, :1]), dim=-1))
         return rgb, self.density(points)
@@ -66,7 +67,7 @@ def test_pruning_skips_the_samples_behind_a_surface_but_not_the_colour():
     field = SphereField(FastConfig(radius=0.7, resolutions=(4,), occupancy_resolution=8))
     evaluated = []
     forward = field.forward_raw
-    field.forward_raw = lambda p, d: evaluated.append(p.shape[0]) or forward(p, d)
+    field.forward_raw = lambda p, d, features=None: evaluated.append(p.shape[0]) or forward(p, d)
     o, d = rays(400)
     d = d * torch.tensor([0.3, 0.3, 1.0])  # a narrow bundle: most rays hit the ball
     full = render_rays(field, o, d, 0.667, 2.0, 128, use_occupancy=False)
@@ -103,6 +104,30 @@ def test_lookup_split_across_threads_equals_the_exported_single_batch():
     assert split.shape == (20_001, 2 * 3)
     torch.testing.assert_close(split, single, atol=1e-6, rtol=1e-6)
     for a, b in zip(split_grads, single_grads):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-5)
+
+
+def test_training_lookup_scatters_the_gradient_grid_sample_computes():
+    """In training the grids' gradient is scattered into each point's 8 corner cells
+    (`_GridLookup`) instead of grid_sample's dense backward; values and gradients must equal
+    grid_sample's own, on grids with unequal sides, points inside, on the faces and
+    outside the box (border padding clamps them to the faces)."""
+    torch.manual_seed(0)
+    field = FastField(FastConfig(resolutions=(8, (5, 9, 13), 32)))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.uniform_(-1.0, 1.0)
+    x = torch.rand(20_001, 3) * 2.4 - 1.2
+    x[:50] = torch.tensor([1.0, -1.0, 1.0])  # exactly on corners of the box
+    x[50:100, 0] = 1.0
+    upstream = torch.randn(20_001, 2 * 3)
+    scattered = field._features(x)
+    assert scattered.grad_fn is not None and "GridLookup" in type(scattered.grad_fn).__name__
+    expected = field._lookup(x, tuple(field.grids))  # grid_sample's autograd
+    torch.testing.assert_close(scattered, expected, atol=0, rtol=0)
+    got = torch.autograd.grad((scattered * upstream).sum(), list(field.grids))
+    want = torch.autograd.grad((expected * upstream).sum(), list(field.grids))
+    for a, b in zip(got, want):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-5)
 
 
