@@ -3,7 +3,8 @@ train split (every view but 0, 8, 16, …), score its test views with `nerf-trai
 SSIM) at the same size, against training wall time, beside the NeRF paper's numbers for fern.
 
     python bench/bench_llff.py                                  # fern, images_8, 900 s
-    python bench/bench_llff.py --budgets 300,900 --plot docs/fern_psnr_vs_time.png
+    python bench/bench_llff.py --budgets 300,900 --plot docs/fern_psnr_vs_time.png \
+        --figure docs/fern_test_view.jpg
     python bench/bench_llff.py --train-args '--distortion-weight 0' --tag nodist
 
 Runs one after the other (two heavy jobs on 2 cores spoil both). Each run goes to
@@ -27,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_protocol import snapshot_curve, train_with_snapshots  # noqa: E402
+from bench.bench_protocol import figure, snapshot_curve, train_with_snapshots  # noqa: E402
 from bench.common import machine, plot_curves, run_python, show_defaults, table  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "fern"
@@ -42,10 +43,14 @@ def score(checkpoint: Path, data: Path, downscale: int, out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
+def run_folder(data: Path, downscale: int, budget: float, tag: str) -> Path:
+    return OUT / f"llff_{data.name}_{downscale}_{budget:g}s{'_' + tag if tag else ''}"
+
+
 def one(data: Path, downscale: int, budget: float, overwrite: bool, snapshot_every: float,
         train_args: list[str], tag: str) -> tuple[list, list]:
     """(table row, [(seconds, iteration, test PSNR, test SSIM)] for each snapshot)."""
-    folder = OUT / f"llff_{data.name}_{downscale}_{budget:g}s{'_' + tag if tag else ''}"
+    folder = run_folder(data, downscale, budget, tag)
     if overwrite and folder.exists():
         shutil.rmtree(folder)
     start = time.perf_counter()
@@ -78,6 +83,8 @@ def main() -> int:
     p.add_argument("--train-args", default="",
                    help="extra `nerf-train scene` options for every run")
     p.add_argument("--tag", default="", help="suffix of the run folders (for --train-args runs)")
+    p.add_argument("--figure", type=Path, default=None,
+                   help="write the last run's test view 8, its photo and a spiral frame here")
     args = show_defaults(p).parse_args()
     if not args.data.is_dir():
         print(f"skipping: {args.data} not found")
@@ -98,6 +105,9 @@ def main() -> int:
         plot_curves(curves, args.plot, f"{args.data.name}: every 8th view held out",
                     "LLFF test views",
                     None if reference is None else ("NeRF paper, a GPU-day", *reference))
+    if args.figure is not None:
+        figure(run_folder(args.data, args.downscale, float(args.budgets.split(",")[-1]),
+                          args.tag), args.figure, camera_path="spiral")
     return 0
 
 

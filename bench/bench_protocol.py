@@ -82,6 +82,32 @@ def snapshot_curve(folder: Path, snapshot_every: float, score) -> list:
     return curve
 
 
+def figure(folder: Path, path: Path, camera_path: str = "orbit") -> None:
+    """A test view rendered from the exported model (`nerf-view --headless --poses` of the
+    cameras `nerf-train eval` wrote to eval_test/) beside the held-out image, and a frame of
+    `nerf-view --path camera_path` (orbit: a turntable; spiral: LLFF's), side by side: what
+    the README shows."""
+    import numpy as np
+    from PIL import Image
+
+    model = folder / "model.onnx"
+    run_python(["-m", "export", str(folder / "checkpoint.pt"), "-o", str(model)])
+    views = folder / "figure_views.npz"
+    run_python(["-m", "viewer", str(model), "--headless", "--poses",
+                str(folder / "eval_test" / "cameras.npz"), "--out", str(views)])
+    frames = folder / f"figure_{camera_path}"
+    run_python(["-m", "viewer", str(model), "--headless", "--path", camera_path, "--seconds", "1",
+                "--fps", "8", "--out", str(frames)])
+    rendered = np.load(views)["images"]
+    truth = np.load(folder / "eval_test" / "cameras.npz")["images"]
+    index = min(1, len(rendered) - 1)  # test view 8 where there is one
+    path_frame = np.asarray(Image.open(sorted(frames.glob("*.png"))[3]).convert("RGB"))
+    tiles = [np.clip(rendered[index][..., :3], 0, 1) * 255, np.clip(truth[index][..., :3], 0, 1)
+             * 255, path_frame]
+    Image.fromarray(np.concatenate(tiles, axis=1).astype(np.uint8)).save(path, quality=92)
+    print(f"figure -> {path}")
+
+
 def score(checkpoint: Path, size: int, background: str, out: Path) -> dict:
     run_python(["-m", "train", "eval", str(checkpoint), str(DATA), "--split", "test", "--size",
                 str(size), "--background", background, "--out", str(out), "--quiet"])

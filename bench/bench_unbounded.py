@@ -29,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_protocol import snapshot_curve, train_with_snapshots  # noqa: E402
+from bench.bench_protocol import figure, snapshot_curve, train_with_snapshots  # noqa: E402
 from bench.common import machine, plot_curves, run_python, show_defaults, table  # noqa: E402
 from train.room import room_transforms  # noqa: E402
 
@@ -73,31 +73,6 @@ def one(data: Path, scene: str, budget: float, overwrite: bool, snapshot_every: 
            f"{100 * (wall / budget - 1):+.1f}%", len(result["per_view"]), result["psnr"],
            result["ssim"]]
     return row, curve
-
-
-def figure(folder: Path, path: Path) -> None:
-    """A test view rendered from the exported model (`nerf-view --headless --poses` of the
-    cameras `nerf-train eval` wrote) beside the held-out image, and a frame of the turntable
-    path (`--path orbit`), side by side: what the README shows."""
-    import numpy as np
-    from PIL import Image
-
-    model = folder / "model.onnx"
-    run_python(["-m", "export", str(folder / "checkpoint.pt"), "-o", str(model)])
-    views = folder / "figure_views.npz"
-    run_python(["-m", "viewer", str(model), "--headless", "--poses",
-                str(folder / "eval_test" / "cameras.npz"), "--out", str(views)])
-    frames = folder / "figure_orbit"
-    run_python(["-m", "viewer", str(model), "--headless", "--path", "orbit", "--seconds", "1",
-                "--fps", "8", "--out", str(frames)])
-    rendered = np.load(views)["images"]
-    truth = np.load(folder / "eval_test" / "cameras.npz")["images"]
-    index = min(1, len(rendered) - 1)  # test view 8 where there is one
-    orbit = np.asarray(Image.open(sorted(frames.glob("*.png"))[3]).convert("RGB"))
-    tiles = [np.clip(rendered[index][..., :3], 0, 1) * 255, np.clip(truth[index][..., :3], 0, 1)
-             * 255, orbit]
-    Image.fromarray(np.concatenate(tiles, axis=1).astype(np.uint8)).save(path, quality=92)
-    print(f"figure -> {path}")
 
 
 def main() -> int:

@@ -77,9 +77,11 @@ class FastConfig:
         return self.radius if isinstance(self.radius, tuple) else (self.radius,) * 3
 
 
-PIXELS_PER_CELL = 3.0
+PIXELS_PER_CELL = 2.0
 """A warped scene's finest grid level: one cell per this many pixels of the training views
-across x and y (`box_resolutions`)."""
+across x and y (`box_resolutions`). Fern at 300 s: 2 px 23.62 dB beat 3 px 23.43 and 1.5 px
+23.44 once the grids' gradients stopped costing a dense pass per step (BENCHMARKS.md,
+"Session 15"); with the dense backward, 3 px had won (session 12)."""
 CELLS_PER_SAMPLE = 2.0
 """... and this many cells per sample spacing along z."""
 
@@ -275,36 +277,47 @@ def corner_weights(x: torch.Tensor, shape) -> tuple[torch.Tensor, torch.Tensor]:
     return ((cell[:, 2] * H + cell[:, 1]) * W + cell[:, 0])[:, None] + offsets, weight
 
 
+SCATTER_CELLS_PER_POINT = 8.0
+"""A grid level's gradient is scattered (`_GridLookup`) when it has at least this many cells
+per looked-up point (a point touches 8); coarser levels keep grid_sample's dense backward,
+whose cost grows with the cells, not the points (BENCHMARKS.md, "Session 15")."""
+
+
 class _GridLookup(torch.autograd.Function):
-    """FastField's feature lookup in training: grid_sample's values, and each grid's gradient
-    scattered into the 8 corners of every point's cell (points carry none).
+    """FastField's feature lookup in training: grid_sample's values, and the gradient of each
+    fine grid scattered into the 8 corners of every point's cell (points carry none).
 
     grid_sample's own backward over the per-thread expanded grids zero-fills one whole grid
-    gradient per thread, then sums them: on fern that was a third of a training step
-    (BENCHMARKS.md, "Session 15"). The scatter touches only the cells the batch reached.
+    gradient per thread, then sums them: on fern's finest levels that was a third of a
+    training step. The scatter costs per point instead, so the coarse levels (fewer than
+    SCATTER_CELLS_PER_POINT cells a point) keep grid_sample's backward.
     """
 
     @staticmethod
     def forward(ctx, x, lookup, *grids):
-        ctx.save_for_backward(x)
-        ctx.shapes = [g.shape for g in grids]
+        ctx.save_for_backward(x, *grids)
         return lookup(x, grids)
 
     @staticmethod
     def backward(ctx, grad):
-        (x,) = ctx.saved_tensors
+        x, *grids = ctx.saved_tensors
         grads, column = [], 0
-        for shape in ctx.shapes:
-            features = shape[1]
-            index, weight = corner_weights(x, shape[-3:])
-            index = index.reshape(-1)
-            grid_grad = torch.zeros(features, shape[-3:].numel(), dtype=grad.dtype,
-                                    device=grad.device)
-            for f in range(features):
-                grid_grad[f].scatter_add_(0, index, (weight * grad[:, column + f, None])
-                                          .reshape(-1))
-            grads.append(grid_grad.reshape(shape))
+        for grid in grids:
+            features, shape = grid.shape[1], grid.shape[-3:]
+            upstream = grad[:, column:column + features]
             column += features
+            if shape.numel() < SCATTER_CELLS_PER_POINT * x.shape[0]:
+                with torch.enable_grad():
+                    leaf = grid.detach().requires_grad_()
+                    grads.append(torch.autograd.grad(FastField._lookup(x, (leaf,)), leaf,
+                                                     upstream)[0])
+                continue
+            index, weight = corner_weights(x, shape)
+            index = index.reshape(-1)
+            grid_grad = torch.zeros(features, shape.numel(), dtype=grad.dtype, device=grad.device)
+            for f in range(features):
+                grid_grad[f].scatter_add_(0, index, (weight * upstream[:, f, None]).reshape(-1))
+            grads.append(grid_grad.reshape(grid.shape))
         return (None, None, *grads)
 
 

@@ -2,7 +2,7 @@ import numpy as np
 import torch
 
 from train.data import load_scene
-from train.fast import FastConfig, FastField, render_rays
+from train.fast import SCATTER_CELLS_PER_POINT, FastConfig, FastField, render_rays
 from train.fit_scene import train_scene
 from train.presets import get_preset
 from train.rendering import volumetric_rendering
@@ -108,19 +108,23 @@ def test_lookup_split_across_threads_equals_the_exported_single_batch():
 
 
 def test_training_lookup_scatters_the_gradient_grid_sample_computes():
-    """In training the grids' gradient is scattered into each point's 8 corner cells
-    (`_GridLookup`) instead of grid_sample's dense backward; values and gradients must equal
-    grid_sample's own, on grids with unequal sides, points inside, on the faces and
-    outside the box (border padding clamps them to the faces)."""
+    """In training a fine grid's gradient is scattered into each point's 8 corner cells
+    (`_GridLookup`), a coarse one's comes from grid_sample's backward; values and gradients
+    must equal grid_sample's own, on grids with unequal sides (the finest two scattered:
+    ≥ SCATTER_CELLS_PER_POINT cells a point), points inside, on the faces and outside the
+    box (border padding clamps them to the faces)."""
     torch.manual_seed(0)
-    field = FastField(FastConfig(resolutions=(8, (5, 9, 13), 32)))
+    field = FastField(FastConfig(resolutions=(8, (40, 30, 50), 48)))
+    n = 6_001
+    assert [g[0, 0].numel() >= SCATTER_CELLS_PER_POINT * n for g in field.grids] == \
+        [False, True, True]
     with torch.no_grad():
         for grid in field.grids:
             grid.uniform_(-1.0, 1.0)
-    x = torch.rand(20_001, 3) * 2.4 - 1.2
+    x = torch.rand(n, 3) * 2.4 - 1.2
     x[:50] = torch.tensor([1.0, -1.0, 1.0])  # exactly on corners of the box
     x[50:100, 0] = 1.0
-    upstream = torch.randn(20_001, 2 * 3)
+    upstream = torch.randn(n, 2 * 3)
     scattered = field._features(x)
     assert scattered.grad_fn is not None and "GridLookup" in type(scattered.grad_fn).__name__
     expected = field._lookup(x, tuple(field.grids))  # grid_sample's autograd
@@ -129,6 +133,40 @@ def test_training_lookup_scatters_the_gradient_grid_sample_computes():
     want = torch.autograd.grad((expected * upstream).sum(), list(field.grids))
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-5)
+
+
+def test_the_full_pass_reuses_the_probes_features_with_the_same_values_and_gradients():
+    """With early termination, the full pass takes the density probe's grid features of the
+    visible samples back (`density(…, with_features=True)`) instead of looking them up
+    again: the render and every parameter's gradient must equal the lookup's."""
+    torch.manual_seed(0)
+    field = FastField(FastConfig(radius=0.7, resolutions=(8, (12, 16, 20)),
+                                 occupancy_resolution=16))
+    with torch.no_grad():
+        for g in field.grids:
+            g.normal_(0, 1.5)
+        field.density_net[-1].bias[0] += 3.0  # dense enough that rays turn opaque
+    o, d = rays(400)
+    forward, evaluated = field.forward_raw, []
+
+    def render_and_grads():
+        field.zero_grad(set_to_none=True)
+        result = render_rays(field, o, d, 0.667, 2.0, 64, use_occupancy=False,
+                             prune_below=1e-2, intermediates=False)
+        (result.rgb.square().sum() + result.opacity.sum()).backward()
+        return result, [p.grad.clone() for p in field.parameters()]
+
+    field.forward_raw = lambda p, d, features=None: (evaluated.append(p.shape[0])
+                                                     or forward(p, d, features))
+    reused, reused_grads = render_and_grads()
+    assert evaluated[0] < 0.6 * 400 * 64  # the probe hid many samples from the full pass
+    field.forward_raw = lambda p, d, features=None: forward(p, d)  # look the features up again
+    looked_up, looked_up_grads = render_and_grads()
+    for name in ("rgb", "depth", "opacity"):
+        torch.testing.assert_close(getattr(reused, name), getattr(looked_up, name),
+                                   atol=1e-6, rtol=1e-6)
+    for a, b in zip(reused_grads, looked_up_grads):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
 
 def _exact_total_variation(field):

@@ -1,0 +1,97 @@
+"""What one fast-preset training step costs, the grids' gradient two ways, in one process
+(issue 26: more steps in the same budget): the baseline is grid_sample's own autograd (its
+backward over the per-thread expanded grids, and the full pass looking every visible sample's
+features up again after the early-termination probe); the current path is `train.fast`'s
+(`_GridLookup`: the gradient scattered into each sample's 8 corner cells; the probe's
+features taken back).
+
+    python bench/bench_step.py                              # fern images_8, from scratch
+    python bench/bench_step.py --checkpoint RUN/checkpoint.pt   # a trained run's occupancy
+
+The two alternate, --steps each, --repeats times (these machines drift: a ratio inside one
+run is what to read). A fresh model first trains --warmup steps so that the occupancy grid
+and early termination prune as they do in a run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench.common import machine, show_defaults, table  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "fern"
+
+
+def grid_sample_autograd(field, x, known=None):
+    """The baseline lookup: grid_sample with its own backward, features never reused."""
+    return field._lookup(x, tuple(field.grids))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=DATA, help="an LLFF folder (or any scene)")
+    p.add_argument("--downscale", type=int, default=8, help="its images_N (LLFF folders)")
+    p.add_argument("--size", type=int, default=None, help="other scenes: their width")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="resume this run (its occupancy grid) instead of training --warmup")
+    p.add_argument("--warmup", type=int, default=300, help="steps before measuring")
+    p.add_argument("--steps", type=int, default=30, help="steps per measurement")
+    p.add_argument("--repeats", type=int, default=3, help="measurements of each variant")
+    args = show_defaults(p).parse_args()
+    if not args.data.exists():
+        print(f"{args.data}: not found (pass --data)", file=sys.stderr)
+        return 2
+
+    import train.fast as fast
+    from train.data import load_scene
+    from train.fit_scene import _start
+    from train.presets import for_scene_model, get_preset
+    from train.steps import choose_step
+
+    llff = (args.data / "poses_bounds.npy").exists()
+    scene = load_scene(args.data, split="train", size=args.size,
+                       downscale=args.downscale if llff else None,
+                       background="black" if llff else "white")
+    kind = scene.scene_model.kind if scene.scene_model is not None else "object"
+    preset, _ = for_scene_model(get_preset("fast"), kind)
+    run = _start(scene, preset, None, None, torch.device("cpu"), args.checkpoint, False)
+    step, state, iteration = choose_step(preset), run.state, run.start_iteration
+    for _ in range(0 if args.checkpoint else args.warmup):
+        iteration += 1
+        step(state, iteration)
+    current = fast.FastField._features
+    variants = {"grid_sample autograd (before)": grid_sample_autograd,
+                "scatter + probe features (now)": current}
+    times = {name: [] for name in variants}
+    try:
+        for _ in range(args.repeats):
+            for name, features in variants.items():
+                fast.FastField._features = features
+                start = time.perf_counter()
+                for _ in range(args.steps):
+                    iteration += 1
+                    step(state, iteration)
+                times[name].append((time.perf_counter() - start) / args.steps)
+    finally:
+        fast.FastField._features = current
+    base = statistics.median(times["grid_sample autograd (before)"])
+    rows = [[name, round(1e3 * statistics.median(t), 1), round(1e3 * min(t), 1),
+             round(base / statistics.median(t), 2)] for name, t in times.items()]
+    print(f"{scene.name}: {scene.W}×{scene.H}, {kind}, occupied "
+          f"{100 * float(state.model.occupancy.float().mean()):.0f}% after {iteration} steps; "
+          f"{machine()}")
+    print(table(["lookup", "ms a step (median)", "best", "speed-up"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
