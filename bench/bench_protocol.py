@@ -88,7 +88,7 @@ def figure(folder: Path, path: Path, camera_path: str = "orbit") -> None:
     `nerf-view --path camera_path` (orbit: a turntable; spiral: LLFF's), side by side: what
     the README shows."""
     import numpy as np
-    from PIL import Image
+    from PIL import Image, ImageDraw
 
     model = folder / "model.onnx"
     run_python(["-m", "export", str(folder / "checkpoint.pt"), "-o", str(model)])
@@ -104,7 +104,18 @@ def figure(folder: Path, path: Path, camera_path: str = "orbit") -> None:
     path_frame = np.asarray(Image.open(sorted(frames.glob("*.png"))[3]).convert("RGB"))
     tiles = [np.clip(rendered[index][..., :3], 0, 1) * 255, np.clip(truth[index][..., :3], 0, 1)
              * 255, path_frame]
-    Image.fromarray(np.concatenate(tiles, axis=1).astype(np.uint8)).save(path, quality=92)
+    per_view = json.loads((folder / "eval_test" / "metrics.json").read_text())["per_view"]
+    name, psnr = per_view[index]["name"], per_view[index]["psnr"]
+    labels = [f"render of {name} ({psnr:.2f} dB)", f"{name}, held out",
+              f"{camera_path} path frame"]
+    band = 24
+    sheet = Image.new("RGB", (sum(t.shape[1] for t in tiles), band + tiles[0].shape[0]), "white")
+    draw, x = ImageDraw.Draw(sheet), 0
+    for tile, label in zip(tiles, labels):
+        sheet.paste(Image.fromarray(tile.astype(np.uint8)), (x, band))
+        draw.text((x + 6, 6), label, fill="black")
+        x += tile.shape[1]
+    sheet.save(path, quality=92)
     print(f"figure -> {path}")
 
 
