@@ -362,33 +362,16 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
     n_rays = origins.shape[0]
     points, depths, spacing = sample_along_rays(scene_model, origins, directions, near, far,
                                                 n_samples, perturb=perturb, generator=generator)
-    if use_occupancy:
-        ray_index, sample_index = torch.nonzero(field.occupied(points), as_tuple=True)
-    else:
-        ray_index, sample_index = torch.nonzero(torch.ones(depths.shape, dtype=torch.bool),
-                                                as_tuple=True)
-    t = depths[ray_index, sample_index]
-    is_last = sample_index == n_samples - 1
-    t_next = depths[ray_index, torch.clamp(sample_index + 1, max=n_samples - 1)]
-    deltas = torch.where(is_last, torch.full_like(t, LAST_DELTA), t_next - t)
-
+    ray_index, sample_index, t, deltas, is_last = _packed_samples(
+        field.occupied(points) if use_occupancy else torch.ones(depths.shape, dtype=torch.bool),
+        depths)
     ctx = autocast if autocast is not None else contextlib.nullcontext()
+    features = None
     if prune_below is not None:
-        # early ray termination for training: a cheap density-only pass without grad finds
-        # the samples hidden behind the surface (T < prune_below); they would add less than
-        # prune_below to the colour, so only the rest go through the full field with grad.
-        # The full pass takes the probe's grid features back rather than looking them up again.
-        with torch.no_grad(), ctx:
-            sigma_probe, features = field.density(points[ray_index, sample_index],
-                                                  with_features=True)
-            sigma_probe = torch.relu(sigma_probe.float())
-        visible = _exclusive_transmittance(sigma_probe * deltas, is_last, ray_index,
-                                           n_rays) >= prune_below
+        visible, features = _probe(field, points[ray_index, sample_index], deltas, is_last,
+                                   ray_index, n_rays, prune_below, ctx)
         ray_index, sample_index = ray_index[visible], sample_index[visible]
         t, deltas, is_last = t[visible], deltas[visible], is_last[visible]
-        features = None if features is None else features[visible]
-    else:
-        features = None
     with ctx:
         seen = directions if view_directions is None else view_directions
         rgb, sigma = field.forward_raw(points[ray_index, sample_index], seen[ray_index],
@@ -417,6 +400,32 @@ def render_rays(field: FastField, origins, directions, near, far, n_samples, per
     return RenderResult(rgb=out_rgb, depth=out_depth, opacity=out_opacity,
                         weights=dense_weights, transmittance=dense_transmittance,
                         alpha=dense_alpha)
+
+
+def _packed_samples(keep, depths):
+    """(ray_index, sample_index, t, δ, is_last) [n_packed] of the samples `keep` [n_rays,
+    n_samples] marks, sorted by ray; δ is the step to the ray's next sample (LAST_DELTA
+    after its last, skipped or not)."""
+    n_samples = depths.shape[1]
+    ray_index, sample_index = torch.nonzero(keep, as_tuple=True)
+    t = depths[ray_index, sample_index]
+    is_last = sample_index == n_samples - 1
+    t_next = depths[ray_index, torch.clamp(sample_index + 1, max=n_samples - 1)]
+    deltas = torch.where(is_last, torch.full_like(t, LAST_DELTA), t_next - t)
+    return ray_index, sample_index, t, deltas, is_last
+
+
+def _probe(field, points, deltas, is_last, ray_index, n_rays: int, prune_below: float, ctx):
+    """(visible [n_packed] bool, their grid features or None): early ray termination for
+    training. A cheap density-only pass without grad finds the samples hidden behind the
+    surface (T < prune_below); they would add less than prune_below to the colour, so only
+    the rest go through the full field with grad, which takes the probe's grid features
+    back rather than looking them up again."""
+    with torch.no_grad(), ctx:
+        sigma, features = field.density(points, with_features=True)
+        sigma = torch.relu(sigma.float())
+    visible = _exclusive_transmittance(sigma * deltas, is_last, ray_index, n_rays) >= prune_below
+    return visible, None if features is None else features[visible]
 
 
 def _exclusive_per_ray(values, ray_index, n_rays):
