@@ -1,7 +1,8 @@
 """Where a model's error lies (issue 26: what would close fern's gap): for every view a
 `nerf-train eval` scored, the PSNR of its render against the image, then after blurring both
-by a Gaussian of σ pixels (what is left is the error coarser than σ), and the mean colour
-offset (what a per-image exposure or appearance code could take away).
+by a Gaussian of σ pixels (what is left is the error coarser than σ), the mean colour
+offset, and the PSNR after the best affine colour map of each render onto its image (3×3 +
+bias, least squares: the most a per-image exposure / white-balance code could take away).
 
     nerf-train eval RUN/checkpoint.pt DATA --split train --out RUN/eval_train
     python bench/bench_residual.py RUN/eval_test RUN/eval_train --figure residual.jpg
@@ -47,8 +48,17 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float(-10.0 * np.log10(max(float(np.mean((a - b) ** 2)), 1e-12)))
 
 
+def colour_mapped(render: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The render through the affine colour map (3×3 + bias) that brings it closest to the
+    image in the least-squares sense."""
+    a = np.concatenate((render.reshape(-1, 3), np.ones((render[..., 0].size, 1))), axis=1)
+    m, *_ = np.linalg.lstsq(a, truth.reshape(-1, 3), rcond=None)
+    return (a @ m).reshape(render.shape)
+
+
 def residuals(folder: Path, sigmas: list[float]) -> list[dict]:
-    """Per view of an eval folder: name, PSNR at each σ (0 = as scored), mean offset."""
+    """Per view of an eval folder: name, PSNR at each σ (0 = as scored), mean offset, PSNR
+    after the best affine colour map."""
     metrics = json.loads((folder / "metrics.json").read_text())
     images = np.load(folder / "cameras.npz")["images"]
     from PIL import Image
@@ -59,7 +69,8 @@ def residuals(folder: Path, sigmas: list[float]) -> list[dict]:
         truth = np.clip(truth[..., :3].astype(np.float64), 0.0, 1.0)
         rows.append({"name": view["name"], "split": metrics.get("split", "?"),
                      "psnr": [psnr(blurred(render, s), blurred(truth, s)) for s in sigmas],
-                     "offset": (render - truth).reshape(-1, 3).mean(0)})
+                     "offset": (render - truth).reshape(-1, 3).mean(0),
+                     "mapped": psnr(colour_mapped(render, truth), truth)})
     return rows
 
 
@@ -104,7 +115,7 @@ def main() -> int:
                   file=sys.stderr)
             return 2
     header = ["folder", "split", "views", "PSNR"] + [f"blur σ {s:g} px" for s in sigmas[1:]] \
-        + ["mean offset (r, g, b)"]
+        + ["mean offset (r, g, b)", "best colour map"]
     rows = []
     for folder in args.folders:
         views = residuals(folder, sigmas)
@@ -115,7 +126,8 @@ def main() -> int:
                         + [round(float(np.mean([v["psnr"][k] for v in group])), 2)
                            for k in range(len(sigmas))]
                         + [" ".join(f"{c:+.4f}" for c in np.mean([v["offset"] for v in group],
-                                                                  axis=0))])
+                                                                  axis=0))]
+                        + [round(float(np.mean([v["mapped"] for v in group])), 2)])
     print(table(header, rows))
     if args.figure is not None:
         sheet(args.folders[0], args.figure)
