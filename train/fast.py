@@ -77,13 +77,17 @@ class FastConfig:
         return self.radius if isinstance(self.radius, tuple) else (self.radius,) * 3
 
 
-PIXELS_PER_CELL = 2.0
+PIXELS_PER_CELL = 1.0
 """A warped scene's finest grid level: one cell per this many pixels of the training views
-across x and y (`box_resolutions`). Fern at 300 s: 2 px 23.62 dB beat 3 px 23.43 and 1.5 px
-23.44 once the grids' gradients stopped costing a dense pass per step (BENCHMARKS.md,
-"Session 15"); with the dense backward, 3 px had won (session 12)."""
-CELLS_PER_SAMPLE = 2.0
-"""... and this many cells per sample spacing along z."""
+across x and y (`box_resolutions`). A fern model's error is detail finer than 2 px (34 dB on
+its training views after a 1 px blur, 25.7 before: `bench/bench_residual.py`); at the step
+count of 900 s a cell per pixel (with CELLS_PER_SAMPLE 1) scored 25.10 dB on the test views,
+1.5 px 24.85, 2 px 24.69 (BENCHMARKS.md, "Session 16"). At 300 s in session 15, with z
+twice as fine, 2 px had beaten 1.5 px and 3 px."""
+CELLS_PER_SAMPLE = 1.0
+"""... and this many cells per sample spacing along z: one, which halves the finest grid
+against two (its Adam step and gradient are dense per cell) and so pays for the finer x, y:
+1 px with one cell a sample costs 0.88× the steps of 2 px with two (session 16)."""
 
 
 def box_resolutions(half_extent, height: int, width: int, n_samples: int, levels: int,
