@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.common import show_defaults, table  # noqa: E402
+from export.format.conventions import psnr  # noqa: E402
 
 
 def blurred(image: np.ndarray, sigma: float) -> np.ndarray:
@@ -42,10 +43,6 @@ def blurred(image: np.ndarray, sigma: float) -> np.ndarray:
         out = sum(w * np.take(padded, np.arange(k, k + out.shape[axis]), axis=axis)
                   for k, w in enumerate(taps))
     return out
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    return float(-10.0 * np.log10(max(float(np.mean((a - b) ** 2)), 1e-12)))
 
 
 def colour_mapped(render: np.ndarray, truth: np.ndarray) -> np.ndarray:
