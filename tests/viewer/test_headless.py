@@ -249,12 +249,12 @@ def test_int8_frame_stays_close_to_the_fp32_frame(models, tmp_path, capsys):
     assert 25 < agreement < 100  # close, and not the fp32 graph again
 
 
-def test_bake_caches_next_to_the_model_per_threshold(models, tmp_path, capsys):
+def test_bake_caches_next_to_the_model_per_threshold(analytic_models, tmp_path, capsys):
     import shutil
 
-    model = tmp_path / "course.onnx"
-    shutil.copy(models["scene"], model)
-    cache = model.with_name("course.onnx.occupancy.npz")
+    model = tmp_path / "ball.onnx"
+    shutil.copy(analytic_models["scene"], model)
+    cache = model.with_name("ball.onnx.occupancy.npz")
     for threshold, bakes in (("1e-4", True), ("1e-4", False), ("0.05", True)):
         assert view([model, "--headless", "--bake", "--bake-threshold", threshold,
                      "--out", tmp_path / "f.png", "--width", 12]) == 0
