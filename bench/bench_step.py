@@ -7,6 +7,10 @@ features taken back).
 
     python bench/bench_step.py                              # fern images_8, from scratch
     python bench/bench_step.py --checkpoint RUN/checkpoint.pt   # a trained run's occupancy
+    python bench/bench_step.py --checkpoint RUN/checkpoint.pt --rays 1024,2048,4096
+
+With --rays, the current lookup at each batch size instead (rays a step, and what a larger
+batch buys in rays a second: the grids' Adam costs per step, not per ray).
 
 The two alternate, --steps each, --repeats times (these machines drift: a ratio inside one
 run is what to read). A fresh model first trains --warmup steps so that the occupancy grid
@@ -46,6 +50,8 @@ def main() -> int:
     p.add_argument("--warmup", type=int, default=300, help="steps before measuring")
     p.add_argument("--steps", type=int, default=30, help="steps per measurement")
     p.add_argument("--repeats", type=int, default=3, help="measurements of each variant")
+    p.add_argument("--rays", default=None,
+                   help="comma-separated rays a step: compare batch sizes instead of lookups")
     args = show_defaults(p).parse_args()
     if not args.data.exists():
         print(f"{args.data}: not found (pass --data)", file=sys.stderr)
@@ -68,6 +74,9 @@ def main() -> int:
     for _ in range(0 if args.checkpoint else args.warmup):
         iteration += 1
         step(state, iteration)
+    if args.rays:
+        return compare_batches(state, step, iteration, [int(r) for r in args.rays.split(",")],
+                               args, scene, kind)
     current = fast.FastField._features
     variants = {"grid_sample autograd (before)": grid_sample_autograd,
                 "scatter + probe features (now)": current}
@@ -90,6 +99,36 @@ def main() -> int:
           f"{100 * float(state.model.occupancy.float().mean()):.0f}% after {iteration} steps; "
           f"{machine()}")
     print(table(["lookup", "ms a step (median)", "best", "speed-up"], rows))
+    return 0
+
+
+def compare_batches(state, step, iteration: int, batches: list[int], args, scene, kind) -> int:
+    """Alternate the batch sizes, --steps each, --repeats times; a table of ms a step and
+    rays a second against the first size."""
+    import dataclasses
+
+    times = {rays: [] for rays in batches}
+    base_preset = state.preset
+    try:
+        for _ in range(args.repeats):
+            for rays in batches:
+                state.preset = dataclasses.replace(base_preset, rays_per_batch=rays)
+                start = time.perf_counter()
+                for _ in range(args.steps):
+                    iteration += 1
+                    step(state, iteration)
+                times[rays].append((time.perf_counter() - start) / args.steps)
+    finally:
+        state.preset = base_preset
+    first = batches[0] / statistics.median(times[batches[0]])
+    rows = [[rays, round(1e3 * statistics.median(t), 1), round(1e3 * min(t), 1),
+             round(rays / statistics.median(t)),
+             round(rays / statistics.median(t) / first, 2)] for rays, t in times.items()]
+    print(f"{scene.name}: {scene.W}×{scene.H}, {kind}, occupied "
+          f"{100 * float(state.model.occupancy.float().mean()):.0f}% after {iteration} steps; "
+          f"{machine()}")
+    print(table(["rays a step", "ms a step (median)", "best", "rays a second",
+                 f"vs {batches[0]}"], rows))
     return 0
 
 
