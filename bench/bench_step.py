@@ -20,6 +20,7 @@ and early termination prune as they do in a run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -75,61 +76,53 @@ def main() -> int:
         iteration += 1
         step(state, iteration)
     if args.rays:
-        return compare_batches(state, step, iteration, [int(r) for r in args.rays.split(",")],
-                               args, scene, kind)
-    current = fast.FastField._features
-    variants = {"grid_sample autograd (before)": grid_sample_autograd,
-                "scatter + probe features (now)": current}
-    times = {name: [] for name in variants}
-    try:
-        for _ in range(args.repeats):
-            for name, features in variants.items():
-                fast.FastField._features = features
-                start = time.perf_counter()
-                for _ in range(args.steps):
-                    iteration += 1
-                    step(state, iteration)
-                times[name].append((time.perf_counter() - start) / args.steps)
-    finally:
-        fast.FastField._features = current
-    base = statistics.median(times["grid_sample autograd (before)"])
-    rows = [[name, round(1e3 * statistics.median(t), 1), round(1e3 * min(t), 1),
-             round(base / statistics.median(t), 2)] for name, t in times.items()]
+        base_preset, batches = state.preset, [int(r) for r in args.rays.split(",")]
+        settings = {rays: lambda rays=rays: setattr(
+            state, "preset", dataclasses.replace(base_preset, rays_per_batch=rays))
+            for rays in batches}
+        try:
+            times = alternate(step, state, iteration, settings, args.steps, args.repeats)
+        finally:
+            state.preset = base_preset
+        first = batches[0] / statistics.median(times[batches[0]])
+        rows = [[rays, round(1e3 * statistics.median(t), 1), round(1e3 * min(t), 1),
+                 round(rays / statistics.median(t)),
+                 round(rays / statistics.median(t) / first, 2)] for rays, t in times.items()]
+        header = ["rays a step", "ms a step (median)", "best", "rays a second",
+                  f"vs {batches[0]}"]
+    else:
+        current = fast.FastField._features
+        settings = {name: lambda lookup=lookup: setattr(fast.FastField, "_features", lookup)
+                    for name, lookup in (("grid_sample autograd (before)", grid_sample_autograd),
+                                         ("scatter + probe features (now)", current))}
+        try:
+            times = alternate(step, state, iteration, settings, args.steps, args.repeats)
+        finally:
+            fast.FastField._features = current
+        base = statistics.median(times["grid_sample autograd (before)"])
+        rows = [[name, round(1e3 * statistics.median(t), 1), round(1e3 * min(t), 1),
+                 round(base / statistics.median(t), 2)] for name, t in times.items()]
+        header = ["lookup", "ms a step (median)", "best", "speed-up"]
     print(f"{scene.name}: {scene.W}×{scene.H}, {kind}, occupied "
           f"{100 * float(state.model.occupancy.float().mean()):.0f}% after {iteration} steps; "
           f"{machine()}")
-    print(table(["lookup", "ms a step (median)", "best", "speed-up"], rows))
+    print(table(header, rows))
     return 0
 
 
-def compare_batches(state, step, iteration: int, batches: list[int], args, scene, kind) -> int:
-    """Alternate the batch sizes, --steps each, --repeats times; a table of ms a step and
-    rays a second against the first size."""
-    import dataclasses
-
-    times = {rays: [] for rays in batches}
-    base_preset = state.preset
-    try:
-        for _ in range(args.repeats):
-            for rays in batches:
-                state.preset = dataclasses.replace(base_preset, rays_per_batch=rays)
-                start = time.perf_counter()
-                for _ in range(args.steps):
-                    iteration += 1
-                    step(state, iteration)
-                times[rays].append((time.perf_counter() - start) / args.steps)
-    finally:
-        state.preset = base_preset
-    first = batches[0] / statistics.median(times[batches[0]])
-    rows = [[rays, round(1e3 * statistics.median(t), 1), round(1e3 * min(t), 1),
-             round(rays / statistics.median(t)),
-             round(rays / statistics.median(t) / first, 2)] for rays, t in times.items()]
-    print(f"{scene.name}: {scene.W}×{scene.H}, {kind}, occupied "
-          f"{100 * float(state.model.occupancy.float().mean()):.0f}% after {iteration} steps; "
-          f"{machine()}")
-    print(table(["rays a step", "ms a step (median)", "best", "rays a second",
-                 f"vs {batches[0]}"], rows))
-    return 0
+def alternate(step, state, iteration: int, settings: dict, steps: int, repeats: int) -> dict:
+    """{setting: [seconds a step of each measurement]}: `repeats` rounds, each applying every
+    setting (a callable) in turn and timing `steps` steps after it."""
+    times = {name: [] for name in settings}
+    for _ in range(repeats):
+        for name, apply in settings.items():
+            apply()
+            start = time.perf_counter()
+            for _ in range(steps):
+                iteration += 1
+                step(state, iteration)
+            times[name].append((time.perf_counter() - start) / steps)
+    return times
 
 
 if __name__ == "__main__":
