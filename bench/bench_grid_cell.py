@@ -47,13 +47,15 @@ def main() -> int:
     if not (args.data / "poses_bounds.npy").exists():
         print(f"{args.data}: not an LLFF folder (no poses_bounds.npy)", file=sys.stderr)
         return 2
-    print(f"# {machine()}")
-    rows = []
-    for (px, z), n in zip(settings, steps):
-        out = OUT / f"grid_cell_{args.data.name}_{args.downscale}_{px:g}px_{z:g}z_{n}"
+    folders = [OUT / f"grid_cell_{args.data.name}_{args.downscale}_{px:g}px_{z:g}z_{n}"
+               for (px, z), n in zip(settings, steps)]
+    for out in folders:  # all of them before any training, not after the earlier ones
         if out.exists() and not args.overwrite:
             print(f"{out}: exists (pass --overwrite to replace it)", file=sys.stderr)
             return 2
+    print(f"# {machine()}")
+    rows = []
+    for (px, z), n, out in zip(settings, steps, folders):
         argv = ["scene", str(args.data), "--downscale", str(args.downscale), "--preset", "fast",
                 "--iterations", str(n), "--out", str(out), "--quiet"]
         if args.overwrite:

@@ -58,7 +58,6 @@ def main() -> int:
         print(f"{args.data}: not found (pass --data)", file=sys.stderr)
         return 2
 
-    import train.fast as fast
     from train.data import load_scene
     from train.fit_scene import _start
     from train.presets import for_scene_model, get_preset
@@ -76,38 +75,55 @@ def main() -> int:
         iteration += 1
         step(state, iteration)
     if args.rays:
-        base_preset, batches = state.preset, [int(r) for r in args.rays.split(",")]
-        settings = {rays: lambda rays=rays: setattr(
-            state, "preset", dataclasses.replace(base_preset, rays_per_batch=rays))
-            for rays in batches}
-        try:
-            times = alternate(step, state, iteration, settings, args.steps, args.repeats)
-        finally:
-            state.preset = base_preset
-        first = batches[0] / statistics.median(times[batches[0]])
-        rows = [[rays, round(1e3 * statistics.median(t), 1), round(1e3 * min(t), 1),
-                 round(rays / statistics.median(t)),
-                 round(rays / statistics.median(t) / first, 2)] for rays, t in times.items()]
-        header = ["rays a step", "ms a step (median)", "best", "rays a second",
-                  f"vs {batches[0]}"]
+        header, rows = compare_batches(step, state, iteration, args,
+                                       [int(r) for r in args.rays.split(",")])
     else:
-        current = fast.FastField._features
-        settings = {name: lambda lookup=lookup: setattr(fast.FastField, "_features", lookup)
-                    for name, lookup in (("grid_sample autograd (before)", grid_sample_autograd),
-                                         ("scatter + probe features (now)", current))}
-        try:
-            times = alternate(step, state, iteration, settings, args.steps, args.repeats)
-        finally:
-            fast.FastField._features = current
-        base = statistics.median(times["grid_sample autograd (before)"])
-        rows = [[name, round(1e3 * statistics.median(t), 1), round(1e3 * min(t), 1),
-                 round(base / statistics.median(t), 2)] for name, t in times.items()]
-        header = ["lookup", "ms a step (median)", "best", "speed-up"]
+        header, rows = compare_lookups(step, state, iteration, args)
     print(f"{scene.name}: {scene.W}×{scene.H}, {kind}, occupied "
           f"{100 * float(state.model.occupancy.float().mean()):.0f}% after {iteration} steps; "
           f"{machine()}")
     print(table(header, rows))
     return 0
+
+
+def compare_lookups(step, state, iteration: int, args) -> tuple[list, list]:
+    """(header, rows): grid_sample's own autograd against train.fast's lookup."""
+    import train.fast as fast
+
+    current = fast.FastField._features
+    settings = {name: lambda lookup=lookup: setattr(fast.FastField, "_features", lookup)
+                for name, lookup in (("grid_sample autograd (before)", grid_sample_autograd),
+                                     ("scatter + probe features (now)", current))}
+    try:
+        times = alternate(step, state, iteration, settings, args.steps, args.repeats)
+    finally:
+        fast.FastField._features = current
+    base = statistics.median(times["grid_sample autograd (before)"])
+    rows = [[name, *_ms(t), round(base / statistics.median(t), 2)] for name, t in times.items()]
+    return ["lookup", "ms a step (median)", "best", "speed-up"], rows
+
+
+def compare_batches(step, state, iteration: int, args, batches: list[int]
+                    ) -> tuple[list, list]:
+    """(header, rows): the current lookup at each batch size, in rays a second too."""
+    base_preset = state.preset
+    settings = {rays: lambda rays=rays: setattr(
+        state, "preset", dataclasses.replace(base_preset, rays_per_batch=rays))
+        for rays in batches}
+    try:
+        times = alternate(step, state, iteration, settings, args.steps, args.repeats)
+    finally:
+        state.preset = base_preset
+    rate = {rays: rays / statistics.median(t) for rays, t in times.items()}
+    rows = [[rays, *_ms(t), round(rate[rays]), round(rate[rays] / rate[batches[0]], 2)]
+            for rays, t in times.items()]
+    return ["rays a step", "ms a step (median)", "best", "rays a second",
+            f"vs {batches[0]}"], rows
+
+
+def _ms(seconds: list[float]) -> list[float]:
+    """[median, best] of the measurements, in ms a step."""
+    return [round(1e3 * statistics.median(seconds), 1), round(1e3 * min(seconds), 1)]
 
 
 def alternate(step, state, iteration: int, settings: dict, steps: int, repeats: int) -> dict:
