@@ -183,6 +183,11 @@ def _add_scene_parser(sub) -> None:
     _add_scene_run_arguments(p)
 
 
+def _rendered_at(preset) -> str:
+    """" (rendered at 128)" where the rendered model samples more than training does."""
+    return f" (rendered at {preset.render_samples})" if preset.render_oversampling > 1 else ""
+
+
 def _per_preset(field: str) -> str:
     """"course 0.0005, fast 0.16": a preset field's value in each preset that sets it, for
     --help."""
@@ -228,6 +233,10 @@ def _add_preset_arguments(p) -> None:
     p.add_argument("--pixel-jitter", action=argparse.BooleanOptionalAction, default=None,
                    help="fast preset: train on rays through random points of their pixels "
                         "(off: it costs held-out PSNR, see BENCHMARKS.md)" + FROM_PRESET)
+    p.add_argument("--render-oversampling", type=positive_int, metavar="K",
+                   help="render the trained model (evaluation, checkpoint, ONNX) with K × "
+                        "--samples per ray (default: from --preset: "
+                        + _per_preset("render_oversampling") + ")")
     p.add_argument("--distortion-weight", type=non_negative_float, metavar="W",
                    help="fast field: weight of the distortion loss (compact weights along each "
                         "ray, no fog; default: " + _per_preset("distortion_weight") + ")")
@@ -338,7 +347,8 @@ def _run_scene(args) -> int:
     if main:
         print(f"{scene.name}: {scene.n_views} views at {scene.W}×{scene.H}, scene model "
               f"{_scene_model_kind(scene)}, preset "
-              f"{preset.name}, {preset.iterations} iterations, {preset.n_samples} samples, "
+              f"{preset.name}, {preset.iterations} iterations, {preset.n_samples} samples"
+              f"{_rendered_at(preset)}, "
               f"{_precision_note(preset.precision, device)} on {device}{ranks}")
     try:
         result = train_scene(scene, preset, out_dir=out, holdout=holdout, device=device,
@@ -415,7 +425,7 @@ _TRAINING_OPTIONS = {
     "eval_every": "eval_every",
     "precision": "precision", "chunk": "chunk", "seed": "seed", "perturb": "perturb",
     "background_opacity": "background_opacity", "tv_weight": "tv_weight",
-    "distortion_weight": "distortion_weight",
+    "distortion_weight": "distortion_weight", "render_oversampling": "render_oversampling",
     "pixel_jitter": "pixel_jitter", "random_background": "random_background",
 }
 RANDOM_BACKGROUND_SHOWN = "white"
@@ -546,6 +556,9 @@ def _add_eval_parser(sub) -> None:
                         "its data_from_world records)")
     p.add_argument("--out", type=Path,
                    help="output folder (default: eval_<split> beside the model)")
+    p.add_argument("--samples", type=positive_int,
+                   help="samples per ray (default: the model's: its training samples × "
+                        "the preset's render oversampling)")
     p.add_argument("--chunk", type=positive_int, default=2**15, help="samples per network call")
     p.add_argument("--device", default="auto", help="checkpoints: auto, cpu or cuda[:N]")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -572,10 +585,10 @@ def _run_eval(args) -> int:
     check_folder_writable(out)  # before rendering every view, not after
     onnx = args.model.suffix == ".onnx"
     if onnx:
-        render, metadata, close = onnx_renderer(args.model, args.chunk)
+        render, metadata, close = onnx_renderer(args.model, args.chunk, args.samples)
     else:
         render, metadata = checkpoint_renderer(args.model, _resolve_device(args.device),
-                                               args.chunk)
+                                               args.chunk, args.samples)
         close = None
     try:
         background = args.background or tuple(metadata.get("background", (0.0, 0.0, 0.0)))
@@ -620,9 +633,10 @@ def trained_scale(metadata: dict) -> float | None:
     return None if scale is None or math.isclose(scale, 1.0) else 1.0 / scale
 
 
-def onnx_renderer(path: Path, chunk: int):
+def onnx_renderer(path: Path, chunk: int, samples: int | None = None):
     """(render, metadata, close) of an exported scene model through the viewer's headless
-    pipeline (exact: no early stop, no baked grid). An entry point may cross packages, as
+    pipeline (exact: no early stop, no baked grid; samples per ray: the model's, or
+    `samples`). An entry point may cross packages, as
     `demo` does; the library modules of train/ never import viewer/."""
     from export.format.runtime import open_model  # onnxruntime and GL load only for .onnx
     from viewer.headless import HeadlessRenderer
@@ -631,7 +645,7 @@ def onnx_renderer(path: Path, chunk: int):
     model = open_model(path)
     if model.metadata["kind"] == "image":
         raise UserError(f"{path}: an image model has no views to evaluate")
-    renderer = HeadlessRenderer(model, RenderSettings(chunk=chunk))
+    renderer = HeadlessRenderer(model, RenderSettings(chunk=chunk, samples=samples))
 
     def render(pose, K, H, W):
         frame = renderer.render(pose, H, W, K)

@@ -103,14 +103,16 @@ def evaluate_views(render: Renderer, views: EvalViews, progress: bool = True) ->
             "renders": renders, "seconds": time.perf_counter() - start}
 
 
-def checkpoint_renderer(path, device: str = "cpu", chunk: int = 2**15
-                        ) -> tuple[Renderer, dict]:
+def checkpoint_renderer(path, device: str = "cpu", chunk: int = 2**15,
+                        samples: int | None = None) -> tuple[Renderer, dict]:
     """(render, render_config) of a scene checkpoint, through the torch reference renderer at
-    the checkpoint's near, far and samples per ray."""
+    the checkpoint's near, far and samples per ray (or `samples`)."""
     payload = load_checkpoint(path)
     if payload["kind"] == "image":
         raise UserError(f"{path}: an image model has no views to evaluate")
     config = scene_render_config(payload, path)
+    if samples is not None:
+        config = {**config, "n_samples": int(samples)}
     model = build_model(payload, path).to(device)
     scene_model = SceneModel.from_dict(config["scene_model"], str(path))
 

@@ -88,7 +88,7 @@ def render_config_for(scene: Scene, preset: ScenePreset, train_idx, test_idx) ->
         "preset": preset.name,
         "near": near,
         "far": far,
-        "n_samples": int(preset.n_samples),
+        "n_samples": int(preset.render_samples),
         "height": scene.H,
         "width": scene.W,
         "intrinsics": np.asarray(scene.intrinsics, dtype=np.float64).tolist(),
@@ -241,8 +241,8 @@ class _Run:
         s = self.state
         start = time.perf_counter()
         stride = 1 if full else progress_stride(self.scene.H, self.scene.W)
-        result = evaluate(s.model, self.scene, self.test_idx, s.near, s.far, s.preset.n_samples,
-                          s.preset.chunk, s.device, stride=stride)
+        result = evaluate(s.model, self.scene, self.test_idx, s.near, s.far,
+                          s.preset.render_samples, s.preset.chunk, s.device, stride=stride)
         s.model.train()
         seconds = time.perf_counter() - start
         self.evaluation_seconds += seconds

@@ -23,6 +23,12 @@ class ScenePreset:
     both). Warm-up and decay scale both alike."""
     n_samples: int = 64
     """Samples per ray, stratified between near and far."""
+    render_oversampling: int = 1
+    """The trained model is rendered (held-out evaluation, the checkpoint's and the ONNX
+    file's n_samples: `nerf-train eval`, the viewer) with n_samples × this samples per ray.
+    A field trained on jittered samples is continuous, and the midpoints of its training
+    count under-resolve its thin surfaces: ×2 gained 0.18–0.21 dB and 0.002–0.009 SSIM on
+    fern, the room and Lego, ×4 and ×8 nothing more (BENCHMARKS.md, "Session 18")."""
     near: float | None = None
     """Near bound; None = the scene's (0.667 for the course data)."""
     far: float | None = None
@@ -93,6 +99,7 @@ class ScenePreset:
             "--rays-per-batch": self.rays_per_batch is None or self.rays_per_batch >= 1,
             "--lr-warmup": self.lr_warmup >= 0,
             "--network-lr": self.network_lr is None or self.network_lr > 0,
+            "--render-oversampling": self.render_oversampling >= 1,
         }
         for option, ok in checks.items():
             if not ok:
@@ -107,6 +114,11 @@ class ScenePreset:
                              f"fast field has grids and networks to give separate rates")
         if self.near is not None and self.far is not None and not 0 <= self.near < self.far:
             raise ValueError(f"--near/--far: need 0 <= near < far, got {self.near}, {self.far}")
+
+    @property
+    def render_samples(self) -> int:
+        """Samples per ray of the rendered model (`render_oversampling`)."""
+        return self.n_samples * self.render_oversampling
 
     @property
     def kind(self) -> str:
@@ -134,7 +146,7 @@ PRESETS: dict[str, ScenePreset] = {
     "fast": ScenePreset(name="fast", model=FastConfig(), iterations=20_000, lr=0.16,
                         network_lr=5e-3, n_samples=128, rays_per_batch=1024, perturb=True,
                         eval_every=500, lr_decay=0.1, lr_warmup=100, precision="auto",
-                        prune_below=1e-3, eval_share=0.1),
+                        prune_below=1e-3, eval_share=0.1, render_oversampling=2),
 }
 
 

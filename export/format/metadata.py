@@ -21,7 +21,8 @@ Keys:
     opset             all     default-domain opset of the graph (int)
     iteration         all     training iterations of the checkpoint (int or null)
     near, far         scene   sampling bounds along the un-normalised ray direction, 0 <= near < far
-    n_samples         scene   samples per ray the model was trained with (default 64)
+    n_samples         scene   samples per ray to render the model with: its training samples ×
+                              the preset's render_oversampling (the fast preset: 2; default 64)
     intrinsics        scene   K [3][3], pixel centres at integer coordinates (a file's cx − ½)
     poses             scene   training cameras [N][4][4], camera-to-world, OpenCV axes, in the
                               world frame the model was trained in

@@ -70,7 +70,7 @@ def test_cli_fast_preset_takes_width_and_regulariser_weights(tmp_path):
     proc = _cli("scene", data, "--preset", "fast", "--iterations", 2, "--eval-every", 2,
                 "--rays-per-batch", 64, "--samples", 16, "--width", 16,
                 "--background-opacity", "0.5", "--tv-weight", "0.25", "--pixel-jitter",
-                "--network-lr", "0.003", "--out", out, "--quiet")
+                "--network-lr", "0.003", "--render-oversampling", 3, "--out", out, "--quiet")
     assert proc.returncode == 0, proc.stderr
     payload = load_checkpoint(out / "checkpoint.pt")
     assert payload["model_config"]["hidden"] == 16
@@ -79,6 +79,8 @@ def test_cli_fast_preset_takes_width_and_regulariser_weights(tmp_path):
     assert payload["render_config"]["train_config"]["background_opacity"] == 0.5
     assert payload["render_config"]["train_config"]["tv_weight"] == 0.25
     assert payload["render_config"]["train_config"]["pixel_jitter"] is True
+    assert payload["render_config"]["n_samples"] == 48  # --samples 16, rendered at 3×
+    assert "16 samples (rendered at 48)" in proc.stdout
 
 
 @pytest.mark.parametrize("args, fragment", [
@@ -166,7 +168,7 @@ def test_help_shows_every_default_and_that_scene_flags_default_to_the_preset():
     assert "(default: 5670)" in image
     scene = {a.dest: a for a in commands["scene"]._actions}
     text = " ".join(commands["scene"].format_help().split())
-    for field in ("lr", "lr_warmup", "network_lr"):  # each preset's value, not "from --preset"
+    for field in ("lr", "lr_warmup", "network_lr", "render_oversampling"):  # each preset's
         values = ", ".join(f"{n} {getattr(p, field):g}" for n, p in sorted(PRESETS.items())
                            if getattr(p, field) is not None)
         assert f"(default: from --preset: {values})" in text, field
@@ -174,5 +176,5 @@ def test_help_shows_every_default_and_that_scene_flags_default_to_the_preset():
     assert "(default: from --preset: fast 0.005)" in text  # course has no separate MLPs
     for dest in ("iterations", "lr", "network_lr", "lr_warmup", "samples", "near", "far", "rays_per_batch", "eval_every",
                  "precision", "chunk", "width", "background_opacity", "pixel_jitter",
-                 "tv_weight", "seed", "perturb"):
+                 "tv_weight", "seed", "perturb", "render_oversampling"):
         assert scene[dest].default is None and "(default: from --preset" in scene[dest].help, dest

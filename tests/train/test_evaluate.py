@@ -232,6 +232,31 @@ def test_eval_from_checkpoint_and_onnx_agree(small_model, capsys):
     assert from_onnx["ssim"] == pytest.approx(from_torch["ssim"], abs=1e-3)
 
 
+def test_eval_samples_renders_checkpoint_and_onnx_alike_at_another_count(small_model):
+    """`nerf-train eval --samples N`: both renderers take N samples a ray instead of the
+    model's 24 (the renders change) and still agree."""
+    from train.cli import onnx_renderer
+    from train.data import load_scene
+    from train.evaluate import checkpoint_renderer, views_from_scene
+
+    checkpoint, onnx, folders = small_model
+    _gl_or_skip()
+    views = views_from_scene(load_scene(folders.nerf_synthetic, split="test",
+                                        background="white"))
+    default = evaluate_views(checkpoint_renderer(checkpoint)[0], views, progress=False)
+    torch_render, config = checkpoint_renderer(checkpoint, samples=60)
+    onnx_render, metadata, close = onnx_renderer(onnx, 4096, samples=60)
+    try:
+        from_torch = evaluate_views(torch_render, views, progress=False)
+        from_onnx = evaluate_views(onnx_render, views, progress=False)
+    finally:
+        close()
+    assert config["n_samples"] == 60 and metadata["n_samples"] == 24
+    for a, b, before in zip(from_torch["renders"], from_onnx["renders"], default["renders"]):
+        np.testing.assert_allclose(b, a, atol=PARITY_ATOL, rtol=0)
+        assert np.abs(a - before).max() > 1e-3  # another sampling, another picture
+
+
 def test_eval_command_writes_metrics_renders_and_table(small_model, tmp_path, capsys):
     from train.cli import main
 

@@ -65,6 +65,25 @@ def test_fast_preset_trains_end_to_end_at_32px(tmp_path):
     assert 0 < model.occupancy.float().mean() < 0.5
 
 
+def test_the_checkpoint_and_the_held_out_renders_take_the_render_samples(scene32, tmp_path,
+                                                                        monkeypatch):
+    """render_oversampling: the checkpoint's n_samples (what eval, export and the viewer
+    render with) and the held-out evaluation's are n_samples × it; training's stay."""
+    import train.fit_scene as fit_scene
+    import train.steps as steps
+    evaluated, trained = [], []
+    evaluate, render_rays = fit_scene.evaluate, steps.render_rays
+    monkeypatch.setattr(fit_scene, "evaluate", lambda *a, **k: evaluated.append(a[5])
+                        or evaluate(*a, **k))
+    monkeypatch.setattr(steps, "render_rays", lambda *a, **k: trained.append(a[5])
+                        or render_rays(*a, **k))
+    preset = get_preset("fast").replace(iterations=2, eval_every=2, n_samples=8,
+                                        rays_per_batch=64, render_oversampling=3)
+    train_scene(scene32, preset, out_dir=tmp_path, progress=False)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["render_config"]["n_samples"] == 24
+    assert set(evaluated) == {24} and set(trained) == {8}
+
+
 def test_metrics_json_and_the_checkpoint_share_one_schema(scene32, tmp_path):
     """metrics.json is the checkpoint's metrics plus the held-out view indices."""
     preset = small_preset(iterations=2, eval_every=2, n_samples=8)

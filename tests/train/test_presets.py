@@ -32,3 +32,15 @@ def test_get_preset_returns_a_copy():
     preset = get_preset("fast")
     preset.lr = 123.0
     assert get_preset("fast").lr != 123.0
+
+
+def test_the_rendered_model_samples_oversampling_times_the_training_count():
+    """The fast preset renders at twice its training samples (BENCHMARKS.md, "Session 18"),
+    the handout's recipe (no jitter: trained at fixed midpoints) at its own; below one is
+    refused, naming the option."""
+    fast, course = get_preset("fast"), get_preset("course")
+    assert (fast.render_oversampling, fast.render_samples) == (2, 2 * fast.n_samples)
+    assert fast.replace(n_samples=64).render_samples == 128
+    assert (course.render_oversampling, course.render_samples) == (1, course.n_samples)
+    with pytest.raises(ValueError, match="--render-oversampling"):
+        fast.replace(render_oversampling=0).validate()

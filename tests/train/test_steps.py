@@ -20,8 +20,9 @@ FAST = dataclasses.replace(get_preset("fast").replace(
     model=FastConfig(resolutions=(8, 12), hidden=16, occupancy_resolution=16), iterations=6,
     n_samples=16, rays_per_batch=256, eval_every=3, precision="fp32", occupancy_warmup=2,
     occupancy_every=2, background_opacity=0.1, tv_weight=0.01, tv_cells=64, pixel_jitter=True,
-    seed=3, lr=1e-2, lr_decay=0.1, lr_warmup=0), network_lr=None)  # the schedule the values
-# below were made with: one rate for the grids and the MLPs
+    seed=3, lr=1e-2, lr_decay=0.1, lr_warmup=0, render_oversampling=1), network_lr=None)
+# the schedule the values below were made with: one rate for the grids and the MLPs, the
+# held-out PSNR rendered at the training samples
 STRATEGIES = {"whole": NERF, "rays": NERF.replace(rays_per_batch=128), "fast": FAST}
 
 # Computed once with the training loop as it was before the step functions (one 165-line
