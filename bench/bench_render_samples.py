@@ -59,8 +59,8 @@ def main() -> int:
                     "test", "--samples", str(samples), "--out", str(folder), "--quiet",
                     *shlex.split(args.eval_args)])
         metrics = json.loads((folder / "metrics.json").read_text())
-        rows.append([f"×{factor:g}", samples, round(metrics["psnr"], 2),
-                     round(metrics["ssim"], 4), round(metrics["seconds"], 1)])
+        rows.append([f"×{factor:g}", samples, f"{metrics['psnr']:.2f}",
+                     f"{metrics['ssim']:.4f}", f"{metrics['seconds']:.1f}"])
     print(f"# {args.checkpoint} (trained with {trained} samples a ray) on {args.data}, "
           f"the test split; {machine()}")
     print(table(["render samples", "per ray", "test PSNR", "test SSIM", "eval s"], rows))
