@@ -67,6 +67,7 @@ class Move:
     start: float  # its first view change (perf_counter)
     first: float  # seconds to the first frame on screen that shows a view of this move
     first_size: tuple[int, int]
+    first_samples: int  # a ray's in that frame (the window's moving frames: RenderSettings)
     refined: float | None  # camera stop to its full-size frame on screen (None: interrupted)
     interrupting: bool  # the previous view's full-size frame was not on screen yet
 
@@ -83,7 +84,7 @@ def moves_of(stats) -> list[Move]:
         if not frames:
             continue
         full = [f for f in frames if f.full]
-        moves.append(Move(start, frames[0].shown_at - start, frames[0].size,
+        moves.append(Move(start, frames[0].shown_at - start, frames[0].size, frames[0].samples,
                           full[-1].shown_at - full[-1].view_at if full else None,
                           previous_done is None or previous_done > start))
         previous_done = full[-1].shown_at if full else None
@@ -105,6 +106,10 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=None,
                    help="onnxruntime threads (default: nerf-view's)")
     p.add_argument("--int8", action="store_true", help="as nerf-view --int8")
+    p.add_argument("--samples", type=int, default=None,
+                   help="samples per ray (default: the model's), as nerf-view --samples")
+    p.add_argument("--moving-samples", type=int, default=None,
+                   help="while moving (default: the window's), as nerf-view --moving-samples")
     args = show_defaults(p).parse_args()
     if not os.environ.get("DISPLAY"):
         p.error("no DISPLAY: run under xvfb-run (see the usage above)")
@@ -112,6 +117,7 @@ def main() -> int:
         p.error(f"{args.model}: no such file")
 
     from viewer.app import AppOptions, run_app  # glfw: only once a display is known
+    from viewer.pipeline import RenderSettings
 
     print(machine())
     print(f"model: {args.model}" + (" (int8)" if args.int8 else ""))
@@ -121,7 +127,9 @@ def main() -> int:
         for interrupt in (False, True):
             model = open_model(args.model, threads=args.threads,
                                precision="int8" if args.int8 else "fp32")
-            stats = run_app(model, AppOptions(width=side, height=side),
+            render = RenderSettings.for_window(samples=args.samples,
+                                               moving_samples=args.moving_samples)
+            stats = run_app(model, AppOptions(width=side, height=side, render=render),
                             script(side, side, args.moves, interrupt=interrupt))
             full = next(f.size for f in stats.timeline if f.full)
             if full != (side, side):
@@ -137,7 +145,9 @@ def main() -> int:
                   f"{len(interrupting)} interrupting, {len(refined)} refined)", file=sys.stderr)
             return 1
         size = statistics.median(m.first_size[0] for m in moves)
-        rows.append([f"{side}²", f"{len(still)} + {len(interrupting)}", f"{size:.0f}²",
+        samples = statistics.median(m.first_samples for m in moves)
+        rows.append([f"{side}²", f"{len(still)} + {len(interrupting)}",
+                     f"{size:.0f}², {samples:.0f} spp",
                      *_ms(still), *_ms(interrupting), *_ms(refined)])
     print(table(["window", "moves (still + interrupting)", "first frame",
                  "first picture ms, from still (median)", "(worst)",

@@ -5,11 +5,12 @@ maps input to the camera (viewer.controls), composites finished blocks into the 
 (viewer.compositor) and draws them (viewer.display). A viewer.worker.RenderWorker thread runs the
 CPU half of the pipeline (rays + onnxruntime) for one requested camera state at a time.
 Progressive (viewer.progressive): while the view changes (Motion), frames are requested at a
-reduced resolution; once it has been still for SETTLE_SECONDS the full resolution follows
-(cancelled between blocks if the view moves again). The last complete frame stays on screen
+reduced resolution and with fewer samples a ray (RenderSettings.moving_samples); once it has
+been still for SETTLE_SECONDS the full frame follows (cancelled between blocks if the view
+moves again). The last complete frame stays on screen
 until the next one is done. `--script` input goes through the same handlers (viewer.script).
 
-Length (~640 lines): everything here touches glfw or the GL context (window, callbacks, frame upload, draw,
+Length (~650 lines): everything here touches glfw or the GL context (window, callbacks, frame upload, draw,
 title); the pure parts already live in controls, progressive (frame sizes, Motion), worker and
 script, and every method is short. What is left would split only by cutting the App's state
 across files.
@@ -36,7 +37,8 @@ from viewer.controls import Controls, image_target, scene_target
 from viewer.display import Display
 from viewer.gl import NEEDS
 from viewer.image_view import ImageViewState, view_rgba
-from viewer.pipeline import RenderSettings, ScenePipeline, StageTimes, orbit_camera
+from viewer.pipeline import (RenderSettings, ScenePipeline, StageTimes, moving_samples_for,
+                             orbit_camera)
 from viewer.progressive import Motion, Progressive
 from viewer.script import Script
 from viewer.worker import Done, Failed, Job, RenderWorker
@@ -83,6 +85,7 @@ class ShownFrame:
     view_at: float
     size: tuple[int, int]
     full: bool  # the full size (window × scale) of the view still current when it showed
+    samples: int = 1  # a ray's (a moving frame's may be fewer: RenderSettings.moving_samples)
 
 
 @dataclass
@@ -232,12 +235,11 @@ class App:
 
     def _set_up_image(self) -> float:
         """Pan/zoom over the image; returns the default render scale (the window's own)."""
-        self.pipeline = self.compositor = self.path = None
+        self.pipeline = self.moving_pipeline = self.compositor = self.path = None
         self.image_view = ImageViewState((int(self.metadata["height"]),
                                           int(self.metadata["width"])), self.window_size)
         self.target = image_target(self.image_view)
         self.background = IMAGE_BACKGROUND
-        self.samples_per_pixel = 1
         return 1.0
 
     def _set_up_scene(self) -> float:
@@ -248,7 +250,8 @@ class App:
         self.path = KeyframeRecorder(self.metadata["data_from_world"])
         self.target = scene_target(self.camera, self.path.frame)
         self.background = self.pipeline.background
-        self.samples_per_pixel = self.pipeline.n_samples
+        self.moving_pipeline = self.pipeline.with_samples(moving_samples_for(
+            self.pipeline.n_samples, self.options.render.moving_samples))
         return 1.0
 
     def _update_pan_speed(self) -> None:
@@ -363,8 +366,16 @@ class App:
         return (self.progressive.interactive_size(self.window_size) if moving
                 else self.progressive.full_size(self.window_size))
 
-    def _key(self, size: tuple[int, int]) -> tuple:
-        return (self.target.state(), size)
+    def _key(self, size: tuple[int, int], moving: bool = False) -> tuple:
+        """What a frame shows: the view, its size and its samples a ray (a moving frame's
+        may be fewer: the still view then refines it even at the same size)."""
+        return (self.target.state(), size, self._samples(moving))
+
+    def _samples(self, moving: bool) -> int:
+        """Samples a ray of a moving or a still frame (an image model's pixel: 1)."""
+        if self.model.is_image:
+            return 1
+        return (self.moving_pipeline if moving else self.pipeline).n_samples
 
     def idle(self) -> bool:
         """Nothing moving or rendering, and the full-resolution frame of this view is shown."""
@@ -392,7 +403,7 @@ class App:
                     yield ImagePixels(rgba, time.perf_counter() - start)
 
             return produce
-        pipeline = self.pipeline
+        pipeline = self.pipeline if refine else self.moving_pipeline
         pose, K = self.path.view(height, width) or (self.camera.pose(),
                                                     pipeline.intrinsics(height, width))
         # a refinement in short blocks, so a move that cancels it is seen soon (progressive)
@@ -410,7 +421,7 @@ class App:
         # rendered once and no reduced or earlier frame's job is in flight when it moves on
         playing = self.path is not None and self.path.playing
         moving = not playing and still_moving
-        key = self._key(self._render_size(moving))
+        key = self._key(self._render_size(moving), moving)
         full_key = self._key(self.progressive.full_size(self.window_size))
 
         def enough(job_key) -> bool:
@@ -498,8 +509,10 @@ class App:
                 texture.release()
         seconds = time.perf_counter() - job.submitted
         width, height = job.size
+        # the stages' rate in still frames' pixels (what a refinement block is sized from)
+        share = job.key[2] / self._samples(moving=False)
         self.progressive.measured(width * height, max(job.times.total, 1e-6),
-                                  None if job.refine else seconds)
+                                  None if job.refine else seconds, sample_share=share)
         self.frames += 1
         if self.path is not None:  # the path frame in the job's key (scene_target's state)
             self.path.shown(job.key[0][-1])  # moves a playing path on, if it is the one due
@@ -508,9 +521,9 @@ class App:
         self.stats.frames = self.frames
         self.stats.last_size, self.stats.last_seconds = job.size, seconds
         self.stats.last_times = job.times
-        self.stats.timeline.append(ShownFrame(time.perf_counter(), job.view_at, job.size,
-                                              job.key == self._key(self.progressive.full_size(
-                                                  self.window_size))))
+        full = job.key == self._key(self.progressive.full_size(self.window_size))
+        self.stats.timeline.append(ShownFrame(time.perf_counter(), job.view_at, job.size, full,
+                                              job.key[2]))
         self.dirty = True
         if self.options.max_frames and self.frames >= self.options.max_frames:
             self.quit = True
@@ -523,7 +536,7 @@ class App:
         if self.shown is not None:
             width, height = self.shown.size
             parts += [f"{width}×{height}", f"{1e3 * self.stats.last_seconds:.0f} ms",
-                      f"{self.samples_per_pixel} spp",
+                      f"{self.shown.key[2]} spp",
                       f"scale {100 * self.progressive.scale:.0f}% (+/-)"]
         if self.active is not None:
             parts.append("refining" if self.active.refine else "moving")

@@ -19,7 +19,8 @@ from viewer.headless import (IMAGE_SUFFIXES, VIDEO_SUFFIXES, VIEWS, check_path_o
                              check_video_output)
 from viewer.path_formats import (NGP_OFFSET, NGP_SCALE, check_path_file_options, path_cameras,
                                  read_path_file)
-from viewer.pipeline import (DEFAULT_BLOCK_SAMPLES, WINDOW_EARLY_STOP, RenderSettings,
+from viewer.pipeline import (DEFAULT_BLOCK_SAMPLES, MIN_MOVING_SAMPLES, MOVING_SHARE,
+                             WINDOW_EARLY_STOP, RenderSettings,
                              check_render_memory)
 from viewer.script import MAX_WINDOW_SIDE, load_script
 from viewer.site import site_server, write_site
@@ -47,6 +48,10 @@ def _add_render_arguments(p) -> None:
     """How a model is evaluated: samples, chunking, skipping, precision, onnxruntime."""
     p.add_argument("--samples", type=positive_int,
                    help="samples per ray (default: the model's)")
+    p.add_argument("--moving-samples", type=positive_int, metavar="N",
+                   help="the window: samples per ray while the view moves (default: "
+                        f"{MOVING_SHARE:g} × --samples or the model's, at least "
+                        f"{MIN_MOVING_SAMPLES}; the still view refines with all of them)")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"samples per onnxruntime call (default {DEFAULT_CHUNK})")
     p.add_argument("--block", type=positive_int, default=DEFAULT_BLOCK_SAMPLES,
@@ -237,8 +242,9 @@ def _check(args, parser) -> None:
                 parser.error(f"{name} {value}: a window side is at most {MAX_WINDOW_SIDE} "
                              "pixels (render larger frames with --headless)")
         return
-    if args.script or args.max_frames:
-        parser.error("--script and --max-frames apply to the window, not --headless")
+    if args.script or args.max_frames or args.moving_samples:
+        parser.error("--script, --max-frames and --moving-samples apply to the window, not "
+                     "--headless")
     if args.out is None:
         parser.error("--headless needs --out")
     suffix = args.out.suffix.lower()
@@ -266,8 +272,11 @@ def _settings(args, window: bool) -> RenderSettings:
     if args.samples and args.samples > args.block:
         raise UserError(f"--samples {args.samples}: one ray must fit in a block of --block "
                         f"{args.block} samples")
+    if args.moving_samples and args.moving_samples > args.block:
+        raise UserError(f"--moving-samples {args.moving_samples}: one ray must fit in a block "
+                        f"of --block {args.block} samples")
     given = {"chunk": args.chunk, "samples": args.samples, "block_samples": args.block,
-             "bake_threshold": args.bake_threshold}
+             "bake_threshold": args.bake_threshold, "moving_samples": args.moving_samples}
     if args.early_stop is not None:
         given["early_stop"] = args.early_stop or None  # 0 = off
     if args.bake is not None:
@@ -366,7 +375,8 @@ def main(argv: list[str] | None = None) -> int:
         scene_only = [name for name, value in (
             ("--azimuth", args.azimuth), ("--elevation", args.elevation),
             ("--radius", args.radius), ("--samples", args.samples),
-            ("--view", args.view != ("rgb",))) if value is not None and value is not False]
+            ("--moving-samples", args.moving_samples), ("--view", args.view != ("rgb",)))
+            if value is not None and value is not False]
         if scene_only:
             raise UserError(f"{args.model}: {scene_only[0]} applies to scene models; "
                             "this is an image model")

@@ -70,6 +70,20 @@ MIN_BAKED_FRACTION = 1e-4
 27) is taken for a bake that found nothing, and not used (`model_occupancy`)."""
 WINDOW_EARLY_STOP = 1e-3
 """The window's early ray termination threshold: colour error below it (`--early-stop`)."""
+MOVING_SHARE = 0.25
+"""The window's frames while the view moves take this share of the still frame's samples a
+ray. On fern (128 samples) its moving frames sat at their smallest size (a 16th of the window
+a side, 32²) and still took 103–151 ms to a first picture; with 32 samples 87–109 ms at 44–53²
+(BENCHMARKS.md, "Session 19")."""
+MIN_MOVING_SAMPLES = 16
+
+
+def moving_samples_for(samples: int, given: int | None = None) -> int:
+    """Samples a ray of the window's moving frames: `given`, else MOVING_SHARE of `samples`
+    (at least MIN_MOVING_SAMPLES, at most `samples`)."""
+    if given is not None:
+        return int(given)
+    return max(min(MIN_MOVING_SAMPLES, samples), round(samples * MOVING_SHARE))
 
 
 @dataclass(frozen=True)
@@ -90,6 +104,9 @@ class RenderSettings:
     or refined from the model's own (viewer/bake.py; approximate, so off by default here)."""
     bake_threshold: float | None = None
     """σδ above which a baked cell counts as occupied (None: the bake's default)."""
+    moving_samples: int | None = None
+    """The window: samples per ray of its frames while the view moves (None: MOVING_SHARE of
+    the frame's own, `moving_samples_for`); the still view's refinement uses every sample."""
 
     @classmethod
     def for_window(cls, **given) -> "RenderSettings":
@@ -377,7 +394,8 @@ class ScenePipeline:
     def __init__(self, metadata: dict, network: Infer, n_samples: int | None = None,
                  block_samples: int = DEFAULT_BLOCK_SAMPLES,
                  occupancy: OccupancyGrid | None = None, early_stop: float | None = None):
-        self.metadata = metadata
+        self.metadata, self.network = metadata, network
+        self.occupancy, self.early_stop = occupancy, early_stop
         self.near = float(metadata["near"])
         self.far = float(metadata["far"])
         self.n_samples = int(n_samples if n_samples is not None else metadata["n_samples"])
@@ -408,6 +426,13 @@ class ScenePipeline:
         network = onnx_infer(model, settings.chunk)
         return cls(model.metadata, network, settings.samples, settings.block_samples,
                    model_occupancy(model, network, settings, log), settings.early_stop)
+
+    def with_samples(self, n_samples: int) -> "ScenePipeline":
+        """This pipeline at another sample count (its network and occupancy grid shared)."""
+        if n_samples == self.n_samples:
+            return self
+        return ScenePipeline(self.metadata, self.network, n_samples, self.block_samples,
+                             self.occupancy, self.early_stop)
 
     @property
     def depth_shown(self) -> tuple[float, float]:

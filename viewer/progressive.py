@@ -72,11 +72,14 @@ class Progressive:
     def coarser(self) -> None:
         self.scale = max(MIN_SCALE, self.scale / SCALE_STEP)
 
-    def measured(self, pixels: int, seconds: float, moving_seconds: float | None = None) -> None:
+    def measured(self, pixels: int, seconds: float, moving_seconds: float | None = None,
+                 sample_share: float = 1.0) -> None:
         """A frame of `pixels` took `seconds` in its stages; moving_seconds: a moving frame's
-        time from request to shown (None: not a moving frame)."""
+        time from request to shown (None: not a moving frame); sample_share: its samples a
+        ray over a still frame's (pixels_per_second counts still frames' pixels)."""
         if seconds > 0:
-            self.pixels_per_second = _average(self.pixels_per_second, pixels / seconds)
+            self.pixels_per_second = _average(self.pixels_per_second,
+                                              pixels * sample_share / seconds)
         if moving_seconds is not None and moving_seconds > 0:
             self.moving_pixels_per_second = _average(self.moving_pixels_per_second,
                                                      pixels / moving_seconds)

@@ -213,6 +213,9 @@ def test_the_window_shows_frames_during_a_drag_and_reports_when(analytic_models,
         # the move ends on its last view, at the full size
         assert frames[-1]["full"] and frames[-1]["view_at"] == last_change, frames
         assert tuple(frames[-1]["size"]) == (96, 72)
+        # while it moved, at 16 of the model's 32 samples a ray; the still view with all 32,
+        # though its moving frames were the full size already
+        assert all(f["samples"] == 16 for f in frames[:-1]) and frames[-1]["samples"] == 32
     assert all(first > 0 for first in seen["first"]) and all(r > 0 for r in seen["refined"])
     assert seen["interrupting"] == [False] * 3, seen  # each drag waited for its refined frame
 

@@ -64,6 +64,8 @@ def test_help_says_where_w_writes_and_what_a_camera_path_sets(capsys, monkeypatc
     (["m.onnx", "--headless", "--poses", "p.npz", "--turntable", "3", "--out", "a.gif"],
      "cannot be combined"),
     (["m.onnx", "--headless", "--out", "a.png", "--script", "s.json"], "apply to the window"),
+    (["m.onnx", "--headless", "--out", "a.png", "--moving-samples", "8"], "apply to the window"),
+    (["m.onnx", "--moving-samples", "0"], "argument --moving-samples: must be >= 1, got 0"),
     (["m.onnx", "--width", "0"], "argument --width: must be >= 1, got 0"),
     (["m.onnx", "--turntable", "many"], "argument --turntable: must be an integer"),
     (["m.onnx", "--azimuth", "nan"], "argument --azimuth: must be finite"),

@@ -16,8 +16,9 @@ from viewer.camera import OrbitCamera
 from export.format.conventions import scale_intrinsics, view_intrinsics
 from export.format.runtime import open_model
 from export.format.occupancy import OccupancyGrid
-from viewer.pipeline import (WINDOW_EARLY_STOP, DenseInfer, Frame, RenderSettings, ScenePipeline,
-                             StageTimes, depth_image, onnx_infer, orbit_camera, render_frame,
+from viewer.pipeline import (MIN_MOVING_SAMPLES, WINDOW_EARLY_STOP, DenseInfer, Frame,
+                             RenderSettings, ScenePipeline, StageTimes, depth_image,
+                             moving_samples_for, onnx_infer, orbit_camera, render_frame,
                              session_threads, to_uint8, up_vector)
 from viewer.rays import get_rays, sample_points
 from viewer.skipping import SkippingInfer
@@ -244,6 +245,30 @@ def test_for_model_builds_the_ray_infer_from_the_settings(analytic_models, compo
     # what an early stop leaves out is at most T < early_stop of a ray's colour and opacity
     np.testing.assert_allclose(got.rgb, want.rgb, atol=0.5, rtol=0)
     np.testing.assert_allclose(got.opacity, want.opacity, atol=0.5, rtol=0)
+
+
+def test_moving_frames_take_a_quarter_of_the_samples_unless_given():
+    assert moving_samples_for(128) == 32 and moving_samples_for(256) == 64
+    assert moving_samples_for(48) == MIN_MOVING_SAMPLES == 16  # a floor ...
+    assert moving_samples_for(8) == 8  # ... never above the still frame's own
+    assert moving_samples_for(128, given=100) == 100
+    assert RenderSettings.for_window().moving_samples is None
+
+
+def test_a_pipeline_at_other_samples_shares_its_network_and_grid(analytic_models, compositor):
+    model = open_model(analytic_models["scene"])
+    full = ScenePipeline.for_model(model, RenderSettings.for_window(samples=64))
+    half = full.with_samples(32)
+    assert full.with_samples(64) is full
+    assert (half.n_samples, half.depths.shape) == (32, (32,))
+    assert half.network is full.network and half.occupancy is full.occupancy
+    assert type(half.infer) is type(full.infer) and half.early_stop == full.early_stop
+    pose = np.asarray(model.metadata["poses"][0])
+    want = render_frame(ScenePipeline.for_model(model, RenderSettings.for_window(samples=32)),
+                        compositor, pose, 12, 12)
+    got = render_frame(half, compositor, pose, 12, 12)
+    assert got.samples_per_pixel == 32
+    np.testing.assert_allclose(got.rgb, want.rgb, atol=1e-6, rtol=0)
 
 
 def test_skipping_blocks_are_packed_and_composite_to_the_dense_frame(compositor):

@@ -62,3 +62,13 @@ def test_moving_frames_are_sized_from_what_moving_frames_took():
     policy.measured(pixels=200 * 200, seconds=0.06, moving_seconds=0.32)  # it took 320 ms
     assert policy.interactive_size((400, 400)) == (100, 100)  # 125 k px/s · 0.08 s = 100²
     assert policy.pixels_per_second > 500_000  # the stages' rate still sizes refine blocks
+
+
+def test_moving_frames_at_fewer_samples_count_as_that_share_of_a_still_frame():
+    """A moving frame at half the samples a ray does twice the pixels a second; refinement
+    blocks (all the samples) are sized from the still frames' rate all the same."""
+    policy = Progressive()
+    policy.measured(pixels=100_000, seconds=1.0, moving_seconds=1.0, sample_share=0.5)
+    assert policy.pixels_per_second == 50_000  # in still frames' pixels
+    assert policy.refine_block_rays(8192) == 1000
+    assert policy.moving_pixels_per_second == 100_000  # the moving frames' own rate
