@@ -206,6 +206,7 @@ def test_a_link_to_the_view_opens_the_same_view_and_a_drag_moves_it(browser, sit
     start = np.asarray(page.evaluate("nerfViewer.pose()"))
     moved = page.evaluate("nerfViewer.drag(40, -25)")
     assert moved["scale"] >= 4 and moved["width"] < 24, moved  # the reduced moving frame
+    assert moved["samples"] == 16, moved  # ... at 16 of the course model's 32 samples a ray
     turned = np.asarray(page.evaluate("nerfViewer.pose()"))
     assert np.abs(turned - start).max() > 0.1
     page.click("#link")

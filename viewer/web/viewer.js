@@ -12,6 +12,13 @@ const CHUNK = 65536;        // samples per onnxruntime call
 const REDUCED = 4;          // the moving frame is 1/REDUCED of the size each way
 const STILL_MS = 150;       // refine once the camera has been still this long
 const MOVING_BUDGET_MS = 100;  // the moving frame aims at this
+const MOVING_SHARE = 0.25;  // ... with this share of the samples a ray (viewer/pipeline.py's rule)
+const MIN_MOVING_SAMPLES = 16;
+
+// Samples a ray of a moving frame (viewer/pipeline.py moving_samples_for).
+function movingSamples(n) {
+  return Math.max(Math.min(MIN_MOVING_SAMPLES, n), Math.round(n * MOVING_SHARE));
+}
 
 const status = document.getElementById("status");
 const hud = document.getElementById("hud");
@@ -37,6 +44,8 @@ class Viewer {
     this.session = session;
     this.compositor = compositor;
     this.depths = sampleDepths(scene.n_samples, scene.near, scene.far, scene.scene_model);
+    this.movingDepths = sampleDepths(movingSamples(scene.n_samples), scene.near, scene.far,
+      scene.scene_model);
     this.contracted = scene.scene_model.kind === "unbounded";
     this.grid = scene.occupancy ? new OccupancyGrid(scene.occupancy) : null;
     this.camera = new OrbitCamera(scene.orbit);
@@ -67,16 +76,16 @@ class Viewer {
     return K;
   }
 
-  // Render pose (model frame) with K (internal) into the compositor's frame; resolves to the
-  // samples evaluated per ray, or (cancellable) null when the camera changed meanwhile.
-  // Call through exclusive().
-  async renderFrame(pose, K, width, height, cancellable = true) {
+  // Render pose (model frame) with K (internal) into the compositor's frame at `depths` (the
+  // model's samples unless given); resolves to the samples evaluated per ray, or
+  // (cancellable) null when the camera changed meanwhile. Call through exclusive().
+  async renderFrame(pose, K, width, height, cancellable = true, depths = this.depths) {
     const generation = this.generation;
     const cancelled = () => cancellable && generation !== this.generation;
     const rays = warpRays(this.scene.scene_model, ...Object.values(cameraRays(height, width, K, pose)));
-    const N = this.depths.length;
+    const N = depths.length;
     const compositor = this.compositor;
-    compositor.begin(width, height, this.depths);
+    compositor.begin(width, height, depths);
     const rows = Math.max(1, Math.min(compositor.rowsPerBand(width), Math.floor(4 * CHUNK / (N * width)) || 1));
     let evaluated = 0;
     const times = { samples: 0, inference: 0, composite: 0 };
@@ -84,7 +93,7 @@ class Viewer {
     const lap = (stage) => { const now = performance.now(); times[stage] += now - clock; clock = now; };
     for (let row = 0; row < height; row += rows) {
       const count = Math.min(rows, height - row);
-      const samples = chunkSamples(rays, row * width, count * width, this.depths, this.grid,
+      const samples = chunkSamples(rays, row * width, count * width, depths, this.grid,
         this.contracted);
       lap("samples");
       const size = count * width * N * 4;
@@ -183,37 +192,40 @@ async function main() {
     + `scene model ${scene.scene_model.kind}${viewer.grid ? ", occupancy skipping" : ""}`);
 
   let moved = true, stillSince = performance.now(), refined = false, busy = false;
-  let msPerPixel = null;  // the last frame's cost: the moving frame's scale follows it
-  const show = async (scaleDown) => {
+  let msPerSample = null;  // the last frame's cost a pixel and sample: the moving frame's scale follows it
+  const show = async (scaleDown, moving) => {
     busy = true;
+    const depths = moving ? viewer.movingDepths : viewer.depths;
     const width = Math.max(1, Math.round(canvas.width / scaleDown));
     const height = Math.max(1, Math.round(canvas.height / scaleDown));
     const start = performance.now();
     const perRay = await viewer.exclusive(async () => {
       const evaluated = await viewer.renderFrame(viewer.camera.pose(),
-        viewer.viewIntrinsics(height, width), width, height);
+        viewer.viewIntrinsics(height, width), width, height, true, depths);
       if (evaluated !== null) viewer.compositor.show(scene.background);
       return evaluated;
     });
     busy = false;
     if (perRay === null) return null;
     const ms = performance.now() - start;
-    msPerPixel = ms / (width * height);
-    hud.textContent = `${ms.toFixed(0)} ms · ${perRay.toFixed(1)} samples/ray · scale 1/${scaleDown}`;
-    return { ms, scale: scaleDown, width, height, samplesPerRay: perRay };
+    msPerSample = ms / (width * height * depths.length);
+    hud.textContent = `${ms.toFixed(0)} ms · ${depths.length} samples, ${perRay.toFixed(1)} `
+      + `samples/ray evaluated · scale 1/${scaleDown}`;
+    return { ms, scale: scaleDown, width, height, samples: depths.length, samplesPerRay: perRay };
   };
   // At least 1/REDUCED each way, less where the last frames say 1/REDUCED would miss the budget.
   const movingScale = () => {
-    if (msPerPixel === null) return REDUCED;
-    const needed = Math.sqrt((msPerPixel * canvas.width * canvas.height) / MOVING_BUDGET_MS);
+    if (msPerSample === null) return REDUCED;
+    const ms = msPerSample * viewer.movingDepths.length * canvas.width * canvas.height;
+    const needed = Math.sqrt(ms / MOVING_BUDGET_MS);
     return Math.max(REDUCED, Math.ceil(needed));
   };
   const changed = () => { moved = true; stillSince = performance.now(); refined = false; viewer.generation++; };
   const tick = async () => {
     try {
       if (!busy) {
-        if (moved) { moved = false; await show(movingScale()); }
-        else if (!refined && performance.now() - stillSince > STILL_MS) { refined = (await show(1)) !== null; }
+        if (moved) { moved = false; await show(movingScale(), true); }
+        else if (!refined && performance.now() - stillSince > STILL_MS) { refined = (await show(1, false)) !== null; }
       }
     } catch (error) {  // shown, and the loop goes on (the next move tries again)
       busy = false;
@@ -229,7 +241,7 @@ async function main() {
     viewer.camera.rotate(dx, dy);
     changed();
     moved = false;
-    return show(movingScale());
+    return show(movingScale(), true);
   };
 
   let drag = null;
