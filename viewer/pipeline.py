@@ -26,11 +26,11 @@ Two calling conventions, one per level:
   (SkippingInfer) gives the pipeline only its evaluated samples: its blocks are packed, and
   their upload and compositing cost ∝ the samples evaluated, not rays × N.
 
-Length (~520 lines): settings, stage timings, the dense infer, the camera helpers and the
-pipeline's blocks; each part is short. The camera helpers (`up_vector`, `forward_limits`,
-`orbit_camera`) are the part to move next (to viewer/camera.py, beside OrbitCamera); left here
-for now because the window, headless renders, camera paths and the web site all import them
-from this module.
+Length (~540 lines): settings (with the moving frames' samples), stage timings, the dense
+infer, the camera helpers and the pipeline's blocks; each part is short. The camera helpers
+(`up_vector`, `forward_limits`, `orbit_camera`) are the part to move next (to viewer/camera.py,
+beside OrbitCamera); left here for now because the window, headless renders, camera paths and
+the web site all import them from this module.
 """
 
 from __future__ import annotations
