@@ -6,6 +6,8 @@ SSIM) at the same size, against training wall time, beside the NeRF paper's numb
     python bench/bench_llff.py --budgets 300,900 --plot docs/fern_psnr_vs_time.png \
         --figure docs/fern_test_view.jpg
     python bench/bench_llff.py --train-args '--distortion-weight 0' --tag nodist
+    python bench/bench_llff.py --tag s20 --from-runs --plot docs/fern_psnr_vs_time.png \
+        --figure docs/fern_test_view.jpg     # plot and figure of finished runs, no training
 
 Runs one after the other (two heavy jobs on 2 cores spoil both). Each run goes to
 bench/out/llff_<scene>_<downscale>_<budget>s[_tag]/ (refused if it exists: --overwrite). The
@@ -70,6 +72,19 @@ def one(data: Path, downscale: int, budget: float, overwrite: bool, snapshot_eve
     return row, curve
 
 
+def finished_curve(folder: Path) -> list:
+    """The curve `one` wrote to folder/test_curve.json; a missing one ends the script (exit 2)."""
+    path = folder / "test_curve.json"
+    if not path.is_file():
+        print(f"{path}: not found (no finished run there; run without --from-runs)",
+              file=sys.stderr)
+        raise SystemExit(2)
+    curve = json.loads(path.read_text())
+    print(f"{folder.name}:", table(["seconds", "iteration", "test PSNR", "test SSIM"],
+                                   [[round(c[0]), c[1], c[2], c[3]] for c in curve]), sep="\n")
+    return curve
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, default=DATA, help="an LLFF (or COLMAP) folder")
@@ -85,6 +100,9 @@ def main() -> int:
     p.add_argument("--tag", default="", help="suffix of the run folders (for --train-args runs)")
     p.add_argument("--figure", type=Path, default=None,
                    help="write the last run's test view 8, its photo and a spiral frame here")
+    p.add_argument("--from-runs", action="store_true",
+                   help="train nothing: read the curves of the finished runs (their "
+                        "test_curve.json) for --plot and --figure")
     args = show_defaults(p).parse_args()
     if not args.data.is_dir():
         print(f"skipping: {args.data} not found")
@@ -92,14 +110,19 @@ def main() -> int:
     print(f"# {machine()}")
     rows, curves = [], {}
     for budget in args.budgets.split(","):
+        if args.from_runs:
+            curves[f"{args.data.name}, {float(budget):g} s {args.tag}".strip()] = finished_curve(
+                run_folder(args.data, args.downscale, float(budget), args.tag))
+            continue
         row, curve = one(args.data, args.downscale, float(budget), args.overwrite,
                          args.snapshot_every, shlex.split(args.train_args), args.tag)
         rows.append(row)
         curves[f"{args.data.name}, {float(budget):g} s {args.tag}".strip()] = curve
         print(table(["seconds", "iteration", "test PSNR", "test SSIM"],
                     [[round(c[0]), c[1], c[2], c[3]] for c in curve]), flush=True)
-    print(table(["scene", "images", "budget", "options", "iterations", "wall s", "vs budget",
-                 "test views", "test PSNR", "test SSIM"], rows))
+    if rows:
+        print(table(["scene", "images", "budget", "options", "iterations", "wall s",
+                     "vs budget", "test views", "test PSNR", "test SSIM"], rows))
     if args.plot is not None:
         reference = NERF_PAPER.get(args.data.name)
         plot_curves(curves, args.plot, f"{args.data.name}: every 8th view held out",
