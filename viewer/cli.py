@@ -51,7 +51,7 @@ def _add_render_arguments(p) -> None:
     p.add_argument("--moving-samples", type=positive_int, metavar="N",
                    help="the window: samples per ray while the view moves (default: "
                         f"{MOVING_SHARE:g} × --samples or the model's, at least "
-                        f"{MIN_MOVING_SAMPLES}; the still view refines with all of them)")
+                        f"{MIN_MOVING_SAMPLES}; at most the still view's, which refines with all of them)")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"samples per onnxruntime call (default {DEFAULT_CHUNK})")
     p.add_argument("--block", type=positive_int, default=DEFAULT_BLOCK_SAMPLES,
@@ -390,8 +390,13 @@ def main(argv: list[str] | None = None) -> int:
     from viewer.app import AppOptions, run_app
 
     if not model.is_image:  # one block holds at least one whole ray
-        check_render_memory(1, 1, args.samples or int(model.metadata["n_samples"]), args.block,
-                            what="--samples")
+        still = args.samples or int(model.metadata["n_samples"])
+        check_render_memory(1, 1, still, args.block, what="--samples")
+        if args.moving_samples and args.moving_samples > still:
+            raise UserError(f"--moving-samples {args.moving_samples}: more than the still view's "
+                            f"{still} samples a ray ("
+                            + (f"--samples {still}" if args.samples else "the model's")
+                            + "); moving frames take fewer, to answer sooner")
     options = AppOptions(width=args.width, height=args.height, render=_settings(args, window=True),
                          screenshot_dir=args.screenshot_dir, max_frames=args.max_frames,
                          azimuth=args.azimuth, elevation=args.elevation, radius=args.radius)

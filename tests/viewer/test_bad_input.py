@@ -233,3 +233,15 @@ def test_a_full_disk_under_a_poses_folder_leaves_it_as_it_was(root, model, poses
         battery.refused(capsys, _headless(model, disk / "new", "--poses", poses, "--width",
                                           "64"), "new", "cannot write")
         assert sorted(os.listdir(disk)) == before  # no new folder, no temporary one
+
+
+def test_moving_frames_with_more_samples_than_the_still_view_are_refused(model, battery,
+                                                                         capsys, monkeypatch):
+    """The window's moving frames take fewer samples a ray than its still view: more (the
+    test model has 32) is refused before any window opens, naming both counts."""
+    monkeypatch.delenv("DISPLAY", raising=False)  # refused before a display is looked for
+    battery.refused(capsys, lambda: main([str(model), "--moving-samples", "64"]),
+                    "--moving-samples 64", "32 samples a ray")
+    battery.refused(capsys, lambda: main([str(model), "--samples", "16", "--moving-samples",
+                                          "24"]), "--moving-samples 24", "16 samples a ray",
+                    "--samples")
