@@ -51,7 +51,8 @@ def _add_render_arguments(p) -> None:
     p.add_argument("--moving-samples", type=positive_int, metavar="N",
                    help="the window: samples per ray while the view moves (default: "
                         f"{MOVING_SHARE:g} × --samples or the model's, at least "
-                        f"{MIN_MOVING_SAMPLES}; at most the still view's, which refines with all of them)")
+                        f"{MIN_MOVING_SAMPLES}; at most the still view's, which refines with "
+                        "all of them)")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"samples per onnxruntime call (default {DEFAULT_CHUNK})")
     p.add_argument("--block", type=positive_int, default=DEFAULT_BLOCK_SAMPLES,
