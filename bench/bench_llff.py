@@ -79,10 +79,13 @@ def finished_curve(folder: Path) -> list:
         print(f"{path}: not found (no finished run there; run without --from-runs)",
               file=sys.stderr)
         raise SystemExit(2)
-    curve = json.loads(path.read_text())
-    print(f"{folder.name}:", table(["seconds", "iteration", "test PSNR", "test SSIM"],
-                                   [[round(c[0]), c[1], c[2], c[3]] for c in curve]), sep="\n")
-    return curve
+    print(f"{folder.name}:")
+    return json.loads(path.read_text())
+
+
+def curve_table(curve: list) -> str:
+    return table(["seconds", "iteration", "test PSNR", "test SSIM"],
+                 [[round(c[0]), c[1], c[2], c[3]] for c in curve])
 
 
 def main() -> int:
@@ -111,15 +114,13 @@ def main() -> int:
     rows, curves = [], {}
     for budget in args.budgets.split(","):
         if args.from_runs:
-            curves[f"{args.data.name}, {float(budget):g} s {args.tag}".strip()] = finished_curve(
-                run_folder(args.data, args.downscale, float(budget), args.tag))
-            continue
-        row, curve = one(args.data, args.downscale, float(budget), args.overwrite,
-                         args.snapshot_every, shlex.split(args.train_args), args.tag)
-        rows.append(row)
+            curve = finished_curve(run_folder(args.data, args.downscale, float(budget), args.tag))
+        else:
+            row, curve = one(args.data, args.downscale, float(budget), args.overwrite,
+                             args.snapshot_every, shlex.split(args.train_args), args.tag)
+            rows.append(row)
         curves[f"{args.data.name}, {float(budget):g} s {args.tag}".strip()] = curve
-        print(table(["seconds", "iteration", "test PSNR", "test SSIM"],
-                    [[round(c[0]), c[1], c[2], c[3]] for c in curve]), flush=True)
+        print(curve_table(curve), flush=True)
     if rows:
         print(table(["scene", "images", "budget", "options", "iterations", "wall s",
                      "vs budget", "test views", "test PSNR", "test SSIM"], rows))
