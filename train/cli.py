@@ -50,7 +50,8 @@ try:  # torch, through the presets' model configs too; main() names it when it i
     from train import distributed
     from train.checkpoint import MODEL_KINDS, load_checkpoint
     from train.perf import PRECISIONS, resolve_precision
-    from train.presets import PRESETS, ScenePreset, for_scene_model, get_preset
+    from train.presets import (PRESETS, SCENE_MODEL_CHANGES, ScenePreset, for_scene_model,
+                               get_preset)
 except ModuleNotFoundError as error:
     if error.name not in TRAIN_EXTRA:
         raise
@@ -189,11 +190,18 @@ def _rendered_at(preset) -> str:
 
 
 def _per_preset(field: str) -> str:
-    """"course 0.0005, fast 0.16": a preset field's value in each preset that sets it, for
-    --help."""
-    return ", ".join(f"{name} {getattr(preset, field):g}"
-                     for name, preset in sorted(PRESETS.items())
-                     if getattr(preset, field) is not None)
+    """"course 0, fast 0; fast on forward and unbounded scenes 0.002": a preset field's value
+    in each preset that sets it, then where a scene model changes it (SCENE_MODEL_CHANGES),
+    for --help."""
+    values = [f"{name} {getattr(preset, field):g}" for name, preset in sorted(PRESETS.items())
+              if getattr(preset, field) is not None]
+    by_value: dict[tuple[str, float], list[str]] = {}
+    for (name, kind), changes in SCENE_MODEL_CHANGES.items():
+        if field in changes:
+            by_value.setdefault((name, changes[field]), []).append(kind)
+    scenes = [f"{name} on {' and '.join(kinds)} scenes {value:g}"
+              for (name, value), kinds in by_value.items()]
+    return ", ".join(values) + ("; " + ", ".join(scenes) if scenes else "")
 
 
 def _add_preset_arguments(p) -> None:
@@ -208,7 +216,9 @@ def _add_preset_arguments(p) -> None:
     p.add_argument("--lr-warmup", type=non_negative_int, metavar="STEPS",
                    help="raise the learning rate linearly over the first STEPS steps, 0 for "
                         "none (default: from --preset: " + _per_preset("lr_warmup") + ")")
-    p.add_argument("--samples", type=positive_int, help="samples per ray" + FROM_PRESET)
+    p.add_argument("--samples", type=positive_int,
+                   help="samples per ray while training (default: from --preset: "
+                        + _per_preset("n_samples") + ")")
     p.add_argument("--near", type=non_negative_float,
                    help="near bound of every ray (default: from --preset, else the scene's)")
     p.add_argument("--far", type=positive_float,

@@ -1,5 +1,6 @@
 import argparse
 import json
+import re
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ from PIL import Image
 from tests import in_process
 from train.checkpoint import load_checkpoint
 from train.cli import build_parser, main
-from train.presets import PRESETS
+from train.presets import PRESETS, SCENE_MODEL_CHANGES
 
 
 def _cli(*args):
@@ -174,6 +175,12 @@ def test_help_shows_every_default_and_that_scene_flags_default_to_the_preset():
         assert f"(default: from --preset: {values})" in text, field
     assert "course 0.0005, fast 0.16" in text and "course 0, fast 100" in text
     assert "(default: from --preset: fast 0.005)" in text  # course has no separate MLPs
+    # where a scene model changes a preset's field, the help says so (the real default)
+    for (preset, kind), changes in SCENE_MODEL_CHANGES.items():
+        for field in set(changes) & {"n_samples", "distortion_weight"}:
+            assert re.search(rf"{preset} on (\w+ and )*{kind}( and \w+)* scenes "
+                             rf"{changes[field]:g}\b", text), (preset, kind, field)
+    assert "course 64, fast 128; fast on forward scenes 64" in text
     for dest in ("iterations", "lr", "network_lr", "lr_warmup", "samples", "near", "far", "rays_per_batch", "eval_every",
                  "precision", "chunk", "width", "background_opacity", "pixel_jitter",
                  "tv_weight", "seed", "perturb", "render_oversampling"):
