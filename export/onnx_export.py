@@ -63,6 +63,8 @@ def graph_module(model: nn.Module, kind: str) -> nn.Module:
     if not hasattr(model, needed):
         raise UserError(f"{type(model).__name__} has no {needed}(): cannot export kind {kind!r}")
     model = copy.deepcopy(model).to(device="cpu", dtype=torch.float32).eval()
+    if hasattr(model, "store_tiles_for_export"):  # the fast field: its grids as atlas tiles
+        model.store_tiles_for_export()
     return ImageGraph(model) if kind == IMAGE_KIND else SceneGraph(model)
 
 

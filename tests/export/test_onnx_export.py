@@ -16,6 +16,7 @@ from export.format import metadata, runtime
 from export.format.errors import UserError
 from train import checkpoint
 from train.checkpoint import save_checkpoint
+from train.fast import FastConfig, FastField
 from train.models import ImageMLP, ImageMLPConfig, NerfConfig, NerfMLP
 from train.rays import get_rays
 from train.rendering import one_forward_pass, volumetric_rendering
@@ -252,6 +253,73 @@ def test_a_new_scene_kind_exports_unchanged(tmp_path, monkeypatch):
                                                torch.from_numpy(directions))
     np.testing.assert_allclose(rgb, rgb_ref.numpy(), atol=ATOL, rtol=RTOL)
     np.testing.assert_allclose(sigma, sigma_ref.numpy(), atol=ATOL, rtol=RTOL)
+
+
+def test_a_fast_field_exports_its_grids_as_atlas_tiles_within_the_parity_contract(
+        tmp_path_factory):
+    """The fast field's graph stores each grid level as its atlas tiles (train/fast.py
+    `tile_grid`), not as the 3D grid, and looks every level up with one bilinear 2D
+    GridSample; onnxruntime stays within the parity contract of torch's evaluating model,
+    on levels whose atlases are not small (non-power-of-two sides, one a slice deep) and on
+    points inside, on and outside the box."""
+    torch.manual_seed(0)
+    field = FastField(FastConfig(radius=(0.9, 1.1, 1.0), occupancy_resolution=8,
+                                 resolutions=(8, (60, 44, 70), (96, 80, 33), (5, 3, 1))))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.uniform_(-1.0, 1.0)
+    model, path = exported(tmp_path_factory, "fast", "fast", field, scene_render_config(),
+                           {"test_psnr": None})
+    graph = onnx.load(path).graph
+    stored = {t.name: tuple(t.dims) for t in graph.initializer}
+    assert not any("grids" in name or len(dims) == 5 for name, dims in stored.items())
+    # the large levels' tiles as stored (onnxruntime pairs them at load); the exporter folds
+    # the small levels' atlases into constants of their own
+    assert {"model.export_tiles_1", "model.export_tiles_2"} <= set(stored)
+    shapes = {v.name: len(v.type.tensor_type.shape.dim) for v in graph.value_info}
+    shapes.update({name: len(dims) for name, dims in stored.items()})
+    lookups = [node for node in graph.node if node.op_type == "GridSample"]
+    assert len(lookups) == len(field.grids)
+    assert all(shapes.get(node.input[0]) == 4 for node in lookups)  # [1, 2C, height, width]
+    points, directions = scene_inputs(20_000, seed=3)
+    points[:100] *= 1.5  # some outside the box
+    rgb, sigma = runtime.open_model(path).run(points, directions)
+    with torch.no_grad():
+        rgb_ref, sigma_ref = model.forward_raw(torch.from_numpy(points),
+                                               torch.from_numpy(directions))
+    np.testing.assert_allclose(rgb, rgb_ref.numpy(), atol=ATOL, rtol=RTOL)
+    np.testing.assert_allclose(sigma, sigma_ref.numpy(), atol=ATOL, rtol=RTOL)
+
+
+@pytest.mark.parametrize(("width", "alike"), [(8192, True), (5166, False)])
+def test_torch_and_onnxruntime_place_points_alike_in_an_atlas_whose_sides_are_powers_of_two(
+        width, alike):
+    """Why the fast field's atlases have sides that are powers of two (train/fast.py
+    `atlas_tiles`): torch's and onnxruntime's bilinear GridSample turn a normalised position
+    into a texel position in different float32 steps, which agree to the bit only then; on a
+    side as long as fern's finest atlas they otherwise differ by ~10⁻³ texel."""
+    from onnx import TensorProto, helper
+
+    generator = torch.Generator().manual_seed(0)
+    image = torch.randn(1, 1, 64, width, generator=generator)
+    grid = (torch.rand(1, 1, 20_000, 2, generator=generator) * 2 - 1)
+    expected = torch.nn.functional.grid_sample(image, grid, mode="bilinear",
+                                               padding_mode="zeros", align_corners=False)
+    node = helper.make_node("GridSample", ["X", "grid"], ["Y"], mode="linear",
+                            padding_mode="zeros", align_corners=0)
+    graph = helper.make_graph(
+        [node], "g", [helper.make_tensor_value_info(n, TensorProto.FLOAT, None)
+                      for n in ("X", "grid")],
+        [helper.make_tensor_value_info("Y", TensorProto.FLOAT, None)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 20)])
+    import onnxruntime as ort
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    got = session.run(None, {"X": image.numpy(), "grid": grid.numpy()})[0]
+    difference = float(np.abs(got - expected.numpy()).max())
+    if alike:
+        assert difference <= 1e-6, difference  # the bilinear weights' rounding only
+    else:
+        assert difference > ATOL, difference
 
 
 def test_export_does_not_touch_the_callers_model(tmp_path):

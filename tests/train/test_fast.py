@@ -2,7 +2,8 @@ import numpy as np
 import torch
 
 from train.data import load_scene
-from train.fast import SCATTER_CELLS_PER_POINT, FastConfig, FastField, render_rays
+from train.fast import (SCATTER_CELLS_PER_POINT, FastConfig, FastField, atlas_lookup,
+                        atlas_tiles, pair_atlas, render_rays, tile_grid)
 from train.fit_scene import train_scene
 from train.presets import get_preset
 from train.rendering import volumetric_rendering
@@ -133,6 +134,81 @@ def test_training_lookup_scatters_the_gradient_grid_sample_computes():
     want = torch.autograd.grad((expected * upstream).sum(), list(field.grids))
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-5)
+
+
+ATLAS_ATOL = 2e-4
+"""atlas_lookup against the 3D lookup on grids of values in [−1, 1] that jump from cell to
+cell: the float32 rounding of a position in an atlas of ~500 texels (~3·10⁻⁵ texel)."""
+
+
+def atlas_field() -> FastField:
+    """Levels with unequal sides, one a single slice deep (D = 1), values that jump."""
+    torch.manual_seed(0)
+    field = FastField(FastConfig(resolutions=(8, (40, 30, 50), (5, 3, 1), 2)))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.uniform_(-1.0, 1.0)
+    return field
+
+
+def atlas_points(n=20_001) -> torch.Tensor:
+    x = torch.rand(n, 3, generator=torch.Generator().manual_seed(1)) * 2.4 - 1.2
+    x[:50] = torch.tensor([1.0, -1.0, 1.0])  # corners, faces and outside the box
+    x[50:100, 2] = 1.0
+    x[100:150, 2] = -1.0
+    return x
+
+
+def test_the_atlas_holds_each_slice_and_the_next_in_one_tile():
+    """tile_grid/pair_atlas: the tile that holds slice k in channels 0…C−1 holds slice k + 1
+    in C…2C−1, every pair of neighbouring slices has a tile, and the sides are powers of two."""
+    grid = torch.arange(2 * 7 * 3 * 5, dtype=torch.float32).reshape(1, 2, 7, 3, 5)
+    down, across = atlas_tiles((7, 3, 5))
+    atlas = pair_atlas(tile_grid(grid), 3)
+    height, width = atlas.shape[-2:]
+    assert atlas.shape[:2] == (1, 4) and height & (height - 1) == 0 and width & (width - 1) == 0
+    assert down * across >= 6 and down * 3 <= height and across * 5 <= width
+    for k in range(6):  # the pairs (k, k + 1)
+        column, row = divmod(k, down)
+        tile = atlas[0, :, row * 3:(row + 1) * 3, column * 5:(column + 1) * 5]
+        torch.testing.assert_close(tile[:2], grid[0, :, k], atol=0, rtol=0)
+        torch.testing.assert_close(tile[2:], grid[0, :, k + 1], atol=0, rtol=0)
+
+
+def test_the_atlas_lookup_equals_the_3d_lookup():
+    """One bilinear 2D lookup of a point's two slices and a lerp along z: the trilinear
+    lookup's values (align_corners, border padding) inside, on the faces and outside."""
+    field = atlas_field()
+    x = atlas_points()
+    expected = field._lookup(x, tuple(field.grids))
+    atlases = [pair_atlas(tile_grid(g), g.shape[-2]) for g in field.grids]
+    got = atlas_lookup(x, atlases, [tuple(g.shape[-3:]) for g in field.grids])
+    assert got.shape == expected.shape == (x.shape[0], 2 * 4)
+    torch.testing.assert_close(got, expected, atol=ATLAS_ATOL, rtol=0)
+
+
+def test_an_evaluating_field_looks_up_its_atlases_and_rebuilds_them_when_the_grids_change():
+    """Eval mode without grad (every render of a trained model, and the exported graph) goes
+    through the atlases; training (and anything with grad) through the 3D lookup. The cached
+    atlases follow an in-place change of the grids."""
+    field = atlas_field()
+    x = atlas_points(4_001)
+    shapes = [tuple(g.shape[-3:]) for g in field.grids]
+
+    def through_atlases():
+        return atlas_lookup(x, [pair_atlas(tile_grid(g.detach()), g.shape[-2])
+                                for g in field.grids], shapes)
+
+    with torch.no_grad():
+        assert not torch.equal(through_atlases(), field._lookup(x, tuple(field.grids)))
+        field.eval()
+        torch.testing.assert_close(field._features(x), through_atlases(), atol=0, rtol=0)
+        field.grids[1].mul_(-0.5)  # an optimiser step, in place
+        torch.testing.assert_close(field._features(x), through_atlases(), atol=0, rtol=0)
+        field.train()
+        torch.testing.assert_close(field._features(x), field._lookup(x, tuple(field.grids)),
+                                   atol=0, rtol=0)
+    assert field._atlas_cache is None  # train() drops the atlases' memory
 
 
 def test_the_full_pass_reuses_the_probes_features_with_the_same_values_and_gradients():
