@@ -9,7 +9,9 @@ records every network call (the evaluated samples, in the pipeline's ray-major o
 1. **Operators**: `--profile-calls` of those calls (from the middle of the frame) again in a
    profiling onnxruntime session; the kernel time by operator type and the heaviest nodes
    (each GridSample node is one grid level's lookup).
-2. **Order** (`--orders`): all of the frame's calls replayed in chunks of the pipeline's size,
+2. **Chunk** (`--chunks`): all of the frame's calls replayed as recorded in calls of each
+   size: how many samples a call suits the caches (the MLPs' activations are 64 wide).
+3. **Order** (`--orders`): all of the frame's calls replayed in chunks of the pipeline's size,
    as recorded and with each block's samples sorted by depth slice (the points' z, quantised
    to `--bins`; stable, so pixel order holds within a slice) and by z then y band: whether
    the lookups are bound by the grids' memory (then sorting by slice would pay) or by the
@@ -34,6 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import machine, show_defaults, table  # noqa: E402
+from export.format.cli import int_list  # noqa: E402
 from export.format.runtime import DEFAULT_CHUNK, default_threads, open_model  # noqa: E402
 from viewer.headless import camera_pose  # noqa: E402
 from viewer.pipeline import RenderSettings, ScenePipeline  # noqa: E402
@@ -105,10 +108,10 @@ def sorted_blocks(points, directions, key) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(out_p), np.concatenate(out_d)
 
 
-def replay(model, points, directions) -> float:
+def replay(model, points, directions, chunk: int = DEFAULT_CHUNK) -> float:
     start = time.perf_counter()
-    for a in range(0, len(points), DEFAULT_CHUNK):
-        model.run_chunk(points[a:a + DEFAULT_CHUNK], directions[a:a + DEFAULT_CHUNK])
+    for a in range(0, len(points), chunk):
+        model.run_chunk(points[a:a + chunk], directions[a:a + chunk])
     return time.perf_counter() - start
 
 
@@ -121,6 +124,10 @@ def main() -> int:
     p.add_argument("--orders", type=int, default=2,
                    help="rounds of the order replay (0: none)")
     p.add_argument("--bins", type=int, default=256, help="depth slices of the sorted orders")
+    p.add_argument("--chunks", type=int_list, default="8192,16384,32768,65536,131072",
+                   help="samples a call of the chunk replay, comma-separated")
+    p.add_argument("--chunk-rounds", type=int, default=2,
+                   help="rounds of the chunk replay (0: none)")
     p.add_argument("--threads", type=int, default=default_threads(),
                    help="onnxruntime threads")
     args = show_defaults(p).parse_args()
@@ -141,10 +148,18 @@ def main() -> int:
           "under the profiler):")
     print(table(["operator", "% of kernel time", "µs a sample"], types))
     print(table(["node", "% of kernel time"], nodes))
-    if args.orders <= 0:
-        return 0
     points = np.concatenate([c[0] for c in calls])
     directions = np.concatenate([c[1] for c in calls])
+    if args.chunks and args.chunk_rounds > 0:
+        rows = [[f"{chunk:,}"] for chunk in args.chunks]
+        for _ in range(args.chunk_rounds):
+            for row, chunk in zip(rows, args.chunks):
+                row.append(f"{replay(model, points, directions, chunk):.2f}")
+        print(f"\nthe frame's {n:,} samples replayed as recorded, by samples a call (s, rounds "
+              f"alternating; the viewer's default: {DEFAULT_CHUNK:,}):")
+        print(table(["chunk"] + [f"round {k + 1}" for k in range(args.chunk_rounds)], rows))
+    if args.orders <= 0:
+        return 0
     bins = args.bins
 
     def slice_of(q):

@@ -1,6 +1,8 @@
 """The fast field's feature lookup in onnxruntime alone: what one sample's six trilinear
-lookups cost, as GridSample (what the exported graph uses) and as one Gather of a per-cell
-corner table (an alternative graph), on random points in the box, one thread (issue 16).
+lookups cost, as 3D GridSample (what the exported graph used until session 21; it now looks
+each level up in a 2D atlas, train/fast.py `atlas_lookup`, and bench/bench_frame_ops.py
+measures that on a frame's own samples) and as one Gather of a per-cell corner table (an
+alternative graph), on random points in the box, one thread (issue 16).
 
     python bench/bench_gridsample.py                  # 2^18 points, best of 5
     python bench/bench_gridsample.py --points 1000000
@@ -41,7 +43,7 @@ def _model(nodes, inits, n):
 
 
 def gridsample_model(grids, n):
-    """One GridSample-20 per level (trilinear, border, align_corners), as the export."""
+    """One GridSample-20 per level (trilinear, border, align_corners), as the export was."""
     nodes = [helper.make_node("Reshape", ["x", "shape5"], ["g"])]
     inits = [_const("shape5", [1, n, 1, 1, 3]), _const("shape2", [FEATURES, n])]
     outs = []

@@ -4,7 +4,9 @@ Why this field: on 2 cores the handout's 8×256 MLP costs ~1.2 MFLOP per sample;
 lookups into a few dense grids followed by two 64-wide layers cost ~20× less, and the grids
 learn local detail in a few hundred steps (the idea of instant-ngp / DVGO, without hashing:
 at 100–200 px a 128³ finest level already matches the pixel footprint). Every op here exists
-in ONNX (GridSample-20 for the 3D trilinear lookups), so the model exports as it trains.
+in ONNX, so the model exports as it trains: the trilinear lookups as GridSample, in the graph
+(and in every render of a trained model) as one bilinear 2D lookup a level of an atlas of its
+depth slices (`atlas_lookup`), which onnxruntime runs ~2.5× faster than the 3D lookup.
 
 An occupancy grid (a [G, G, G] bitfield over the same box, a buffer of the module so it travels
 in the checkpoint and the ONNX metadata) marks the cells that can hold density; samples in
