@@ -1,6 +1,6 @@
 """The fast field's feature lookup in onnxruntime alone: what one sample's six trilinear
 lookups cost, as 3D GridSample (what the exported graph used until session 21; it now looks
-each level up in a 2D atlas, train/fast.py `atlas_lookup`, and bench/bench_frame_ops.py
+each level up in a 2D atlas, train/atlas.py `atlas_lookup`, and bench/bench_frame_ops.py
 measures that on a frame's own samples) and as one Gather of a per-cell corner table (an
 alternative graph), on random points in the box, one thread (issue 16).
 

@@ -8,7 +8,7 @@ the presets (`--preset` lists them), whose model configs live in the torch modul
 Length: one parser and one runner per command (image, scene, eval, render, make-scene, demo;
 `poses` lives in `train.poses_command`, the first command split out),
 plus the scene command's resume rules; every function is short, the module is long because
-the commands are many (~740 lines). The next split is the scene command's parser, runner and
+the commands are many (~750 lines). The next split is the scene command's parser, runner and
 resume rules into a module of their own, as `poses` now is.
 """
 

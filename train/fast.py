@@ -6,17 +6,20 @@ learn local detail in a few hundred steps (the idea of instant-ngp / DVGO, witho
 at 100–200 px a 128³ finest level already matches the pixel footprint). Every op here exists
 in ONNX, so the model exports as it trains: the trilinear lookups as GridSample, in the graph
 (and in every render of a trained model) as one bilinear 2D lookup a level of an atlas of its
-depth slices (`atlas_lookup`), which onnxruntime runs ~2.5× faster than the 3D lookup.
+depth slices (train/atlas.py), which onnxruntime runs ~2.5× faster than the 3D lookup.
 
 An occupancy grid (a [G, G, G] bitfield over the same box, a buffer of the module so it travels
 in the checkpoint and the ONNX metadata) marks the cells that can hold density; samples in
 empty cells are skipped while training and rendering.
+
+Length (~510 lines): the field (grids, MLPs, occupancy, TV), the scattered gradient of its
+training lookup and the packed renderer that training and evaluation share; the lookup of a
+trained model, through atlases, is train/atlas.py.
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -25,6 +28,7 @@ from torch import nn
 
 from export.format.conventions import LAST_DELTA
 from export.format.scene_model import SceneModel
+from train.atlas import atlas_lookup, pair_atlas, tile_grid
 from train.encoding import encoded_dim, positional_encoding
 from train.rendering import RenderResult
 from train.scene_model import sample_along_rays
@@ -306,94 +310,6 @@ class FastField(nn.Module):
         occupied = F.max_pool3d(occupied[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
         self.occupancy.copy_(occupied if hull is None else occupied & hull)
         return float(self.occupancy.float().mean())
-
-
-def _power_of_two(n: int) -> int:
-    return 1 << max(0, math.ceil(math.log2(n)))
-
-
-def atlas_tiles(shape) -> tuple[int, int]:
-    """(tiles down a column, columns) of the atlas of a grid level of `shape` (D, H, W): one
-    H × W tile per pair of neighbouring depth slices, column by column, in an atlas whose
-    sides are powers of two (zeros beyond the tiles) and whose area is the least such.
-
-    Why powers of two: onnxruntime and torch turn a normalised position n into a texel
-    position with different float32 steps, ((n + 1)·S − 1)/2 and (n + 1)·S/2 − 0.5; with the
-    side S a power of two both are exact after the one rounding of n + 1 that they share,
-    so the two agree to the bit on where a point lies (else by ~10⁻³ texel on fern's finest
-    level, which its σ turns into a 10⁻³ relative difference)."""
-    D, H, W = shape
-    pairs = max(D - 1, 1)
-
-    def area(down: int) -> tuple[int, int]:
-        width = _power_of_two(math.ceil(pairs / down) * W)
-        height = _power_of_two(down * H)
-        return width * height, abs(width - height)
-
-    down = min(range(1, pairs + 1), key=area)
-    return down, math.ceil(pairs / down)
-
-
-def tile_grid(grid: torch.Tensor) -> torch.Tensor:
-    """[1, C, (down + 1)·H, across·W]: grid [1, C, D, H, W] as 2D tiles of its depth slices,
-    column j holding slices j·down … j·down + down: one more than its pairs (`atlas_tiles`),
-    so that the slice after every tile lies right below it. What the exported graph stores
-    of a grid level (its size and a slice a column); `pair_atlas` makes the lookup's atlas."""
-    C, D, H, W = grid.shape[1:]
-    down, across = atlas_tiles((D, H, W))
-    index = torch.tensor([min(j * down + r, D - 1) for j in range(across)
-                          for r in range(down + 1)])
-    tiles = grid[:, :, index].reshape(1, C, across, down + 1, H, W)
-    return tiles.permute(0, 1, 3, 4, 2, 5).reshape(1, C, (down + 1) * H, across * W)
-
-
-def pair_atlas(tiles: torch.Tensor, H: int) -> torch.Tensor:
-    """[1, 2C, 2^a, 2^b]: the lookup's atlas of `tile_grid`'s tiles, zeros beyond them to
-    sides that are powers of two (`atlas_tiles`): channels 0…C−1 the slice of each tile,
-    C…2C−1 the slice after it (the tiles H rows lower)."""
-    rows, width = tiles.shape[-2] - H, tiles.shape[-1]
-    tiles = F.pad(tiles, (0, _power_of_two(width) - width, 0, _power_of_two(rows) - rows))
-    return torch.cat((tiles[:, :, :-H], tiles[:, :, H:]), dim=1)
-
-
-def atlas_lookup(x: torch.Tensor, atlases, shapes) -> torch.Tensor:
-    """[n, features · levels]: `FastField._lookup` (trilinear, align_corners, border padding)
-    at x [n, 3] in [-1, 1]³ through each level's atlas (`pair_atlas` of a grid of shape
-    (D, H, W) in `shapes`): one bilinear 2D lookup of the point's two neighbouring depth
-    slices at once, then a lerp along z.
-
-    Why: onnxruntime's 3D GridSample does each channel's work per point in generic code; its
-    bilinear 2D GridSample (zeros padding, no align_corners) plans a point once for all
-    channels. With four channels it costs ~40 % of the 3D lookup, and an exact frame of fern
-    ~25 % less (BENCHMARKS.md, "Session 21"). The values are those of the 3D lookup up to the
-    float32 rounding of a position in the atlas: ~10⁻³ texel on fern's finest level, against
-    ~10⁻⁴ in 3D."""
-    n = x.shape[0]
-    x = x.clamp(-1.0, 1.0)  # border padding: a point outside takes the face's value
-    parts = 1 if torch.compiler.is_exporting() else \
-        max(1, min(torch.get_num_threads(), n // 8192))  # torch parallelises over the batch
-    feats = []
-    for atlas, (D, H, W) in zip(atlases, shapes):
-        down = atlas_tiles((D, H, W))[0]
-        u = (x[:, 0] + 1.0) * (0.5 * (W - 1))  # align_corners: texel-centre coordinates
-        v = (x[:, 1] + 1.0) * (0.5 * (H - 1))
-        w = (x[:, 2] + 1.0) * (0.5 * (D - 1))
-        z0 = torch.floor(w).clamp(0.0, float(max(D - 2, 0)))
-        frac = w - z0
-        column = torch.floor((z0 + 0.5) * (1.0 / down))
-        row = z0 - column * down
-        # the atlas' normalised coordinates (no align_corners: texel i spans [i, i + 1))
-        nx = (column * W + u + 0.5) * (2.0 / atlas.shape[-1]) - 1.0  # sides: powers of two
-        ny = (row * H + v + 0.5) * (2.0 / atlas.shape[-2]) - 1.0
-        grid = torch.stack((nx, ny), dim=-1)
-        if parts > 1 and n % parts:
-            grid = F.pad(grid, (0, 0, 0, parts - n % parts))
-        pair = F.grid_sample(atlas.expand(parts, -1, -1, -1), grid.reshape(parts, 1, -1, 2),
-                             mode="bilinear", padding_mode="zeros", align_corners=False)
-        pair = pair.transpose(0, 1).reshape(atlas.shape[1], -1)[:, :n]  # [2C, n]
-        C = atlas.shape[1] // 2
-        feats.append(pair[:C] + (pair[C:] - pair[:C]) * frac)
-    return torch.cat(feats, dim=0).transpose(0, 1)
 
 
 def corner_weights(x: torch.Tensor, shape) -> tuple[torch.Tensor, torch.Tensor]:

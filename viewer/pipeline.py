@@ -219,7 +219,7 @@ def onnx_infer(model, chunk: int = DEFAULT_CHUNK, workers: int | None = None) ->
     is single-threaded (open_model(threads=1)), else 1. Single-threaded calls side by side cost
     less CPU per sample than one multi-threaded call, because the grid lookups (GridSample)
     parallelise only over their few channels (2 a level in 3D, 4 in the atlas lookup of
-    train/fast.py; measured in 3D: BENCHMARKS.md, "Viewer frame time at size")."""
+    train/atlas.py; measured in 3D: BENCHMARKS.md, "Viewer frame time at size")."""
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     if workers is None:

@@ -257,7 +257,7 @@ def test_a_new_scene_kind_exports_unchanged(tmp_path, monkeypatch):
 
 def test_a_fast_field_exports_its_grids_as_atlas_tiles_within_the_parity_contract(
         tmp_path_factory):
-    """The fast field's graph stores each grid level as its atlas tiles (train/fast.py
+    """The fast field's graph stores each grid level as its atlas tiles (train/atlas.py
     `tile_grid`), not as the 3D grid, and looks every level up with one bilinear 2D
     GridSample; onnxruntime stays within the parity contract of torch's evaluating model,
     on levels whose atlases are not small (non-power-of-two sides, one a slice deep) and on
@@ -294,7 +294,7 @@ def test_a_fast_field_exports_its_grids_as_atlas_tiles_within_the_parity_contrac
 @pytest.mark.parametrize(("width", "alike"), [(8192, True), (5166, False)])
 def test_torch_and_onnxruntime_place_points_alike_in_an_atlas_whose_sides_are_powers_of_two(
         width, alike):
-    """Why the fast field's atlases have sides that are powers of two (train/fast.py
+    """Why the fast field's atlases have sides that are powers of two (train/atlas.py
     `atlas_tiles`): torch's and onnxruntime's bilinear GridSample turn a normalised position
     into a texel position in different float32 steps, which agree to the bit only then; on a
     side as long as fern's finest atlas they otherwise differ by ~10⁻³ texel."""

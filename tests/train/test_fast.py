@@ -1,9 +1,9 @@
 import numpy as np
 import torch
 
+from train.atlas import atlas_lookup, atlas_tiles, pair_atlas, tile_grid
 from train.data import load_scene
-from train.fast import (SCATTER_CELLS_PER_POINT, FastConfig, FastField, atlas_lookup,
-                        atlas_tiles, pair_atlas, render_rays, tile_grid)
+from train.fast import SCATTER_CELLS_PER_POINT, FastConfig, FastField, render_rays
 from train.fit_scene import train_scene
 from train.presets import get_preset
 from train.rendering import volumetric_rendering
