@@ -330,7 +330,8 @@ def _run_scene(args) -> int:
     if args.nproc > 1 and not distributed.launched():
         return distributed.launch_local(args.nproc, args.argv)
     # the command's modules load when it runs (module docstring: ~1 s of matplotlib)
-    from train.fit_scene import check_split, train_scene, write_scene_outputs
+    from train.fit_scene import (check_grid_memory, check_split, train_scene,
+                                 write_scene_outputs)
     from train.stopping import TrainingInterrupted
 
     checkpoint = _check_run_folder(args)
@@ -351,6 +352,7 @@ def _run_scene(args) -> int:
     check_split(scene, preset, holdout)  # --holdout, near/far: before writing anything
     if device == "cpu":  # the host's memory (a GPU's is not checked)
         _check_step_memory(scene, preset)
+        check_grid_memory(scene, preset, holdout)
     main = world.is_main()
     out = ensure_dir(args.out) if main else args.out
     ranks = f" × {world.size} ranks" if world.distributed else ""

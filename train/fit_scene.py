@@ -5,8 +5,9 @@ around it, small helpers resume a run and evaluate on the held-out views (the op
 its learning-rate schedule: `train.optim`). `scene_metrics` is the one place the metrics
 (metrics.json, checkpoint.pt) are built.
 
-Length (~560 lines): the loop itself reads in one screen; the rest is the run's state (`_Run`:
-budget, held-out evaluations, checkpoints, its clock) and the outputs. `_Run` with the
+Length (~600 lines): the loop itself reads in one screen; the rest is the run's state (`_Run`:
+budget, held-out evaluations, checkpoints, its clock), the model a scene gets (`make_model`,
+with the memory its grids will need: `check_grid_memory`) and the outputs. `_Run` with the
 evaluation helpers is the piece to move to a module of its own; not done yet because its
 budget rules are tied to the loop's tests (tests/train/test_fit_scene.py) and deserve their own
 change.
@@ -25,15 +26,17 @@ import torch
 from export.format.progress import progress_bar
 
 from export.format.conventions import psnr_from_mse
-from export.format.errors import UserError
+from export.format.errors import UserError, available_memory
 from export.format.scene_model import SceneModel
 from train.checkpoint import build_model, load_checkpoint, save_checkpoint
+from train.colmap import is_colmap_folder
 from train import distributed
 from train.data import split_views
 from train.distributed import SINGLE, World
-from train.fast import FastField, box_resolutions
+from train.fast import FastConfig, FastField, box_resolutions
 from train.hull import carve_occupancy, fit_box_to_hull
 from train.io import write_json
+from train.llff import is_llff_folder
 from train.models import NerfMLP
 from train.optim import anneal_learning_rate, make_optimizer, regrouped
 from train.perf import tune_allocator
@@ -495,15 +498,7 @@ def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, 
             return "fast", FastField(dataclasses.replace(preset.model, center=center,
                                                          radius=radius, resolutions=resolutions))
         if scene.scene_model is not None and scene.scene_model.warped:
-            index = np.arange(scene.n_views) if train_idx is None else train_idx
-            center, radius = warped_box(scene.scene_model, scene.poses[index],
-                                        scene.camera(index), scene.H, scene.W,
-                                        *depth_range(scene, preset))
-            resolutions = box_resolutions(radius, scene.H, scene.W, preset.n_samples,
-                                          len(preset.model.resolutions))
-            config = dataclasses.replace(preset.model, center=center, radius=radius,
-                                         resolutions=resolutions)
-            return "fast", FastField(config)
+            return "fast", FastField(warped_config(preset, scene, train_idx))
         config = dataclasses.replace(preset.model, center=tuple(float(c) for c in center),
                                      radius=float(radius))
         if train_idx is not None:
@@ -512,6 +507,58 @@ def make_model(preset: ScenePreset, scene: Scene, train_idx=None) -> tuple[str, 
                                      alpha=_alpha(scene, train_idx)) or config
         return "fast", FastField(config)
     return "nerf", NerfMLP(preset.model)
+
+
+def warped_config(preset: ScenePreset, scene: Scene, train_idx=None) -> FastConfig:
+    """The fast field of a warped (forward) scene: its box the training views' frusta in NDC
+    (`warped_box`), its grids a cell per pixel of the views (`box_resolutions`)."""
+    index = np.arange(scene.n_views) if train_idx is None else train_idx
+    center, radius = warped_box(scene.scene_model, scene.poses[index], scene.camera(index),
+                                scene.H, scene.W, *depth_range(scene, preset))
+    resolutions = box_resolutions(radius, scene.H, scene.W, preset.n_samples,
+                                  len(preset.model.resolutions))
+    return dataclasses.replace(preset.model, center=center, radius=radius,
+                               resolutions=resolutions)
+
+
+GRID_TRAINING_BYTES = 28
+"""Bytes of memory a fast-field grid entry costs while training: its float32 value, gradient
+and Adam's two moments (16), and the atlases that in-training evaluations look it up through
+(`train.atlas.pair_atlas`: two slices a texel, sides padded to powers of two; 3× the grid on
+fern, 12)."""
+
+
+def check_grid_memory(scene: Scene, preset: ScenePreset, holdout=None) -> None:
+    """A UserError before anything is allocated or written, where a warped scene's grids (a
+    cell per pixel of its views: `warped_config`) would not fit in memory while training,
+    naming the views' size and the least power-of-two reduction of it that fits. Full-size
+    phone photos (4032×3024) need ~85 GiB. The grids' share is a lower bound of the run's
+    memory (as `train.cli`'s step check, nothing that fits is refused); other scenes' grids
+    do not grow with the views."""
+    if preset.kind != "fast" or scene.scene_model is None or not scene.scene_model.warped:
+        return
+    train_idx, _ = check_split(scene, preset, holdout)
+    config = warped_config(preset, scene, train_idx)
+
+    def needed(height: int, width: int) -> int:
+        levels = box_resolutions(config.half_extent, height, width, preset.n_samples,
+                                 len(config.resolutions))
+        return config.features * sum(math.prod(r) for r in levels) * GRID_TRAINING_BYTES
+
+    available = available_memory()
+    total = needed(scene.H, scene.W)
+    if available is None or total <= available:
+        return
+    fits = next((f for f in (2 ** k for k in range(1, 12))
+                 if needed(max(1, scene.H // f), max(1, scene.W // f)) <= available), None)
+    option = ("a larger --downscale" if is_llff_folder(scene.name)
+              or is_colmap_folder(scene.name) else "--size")
+    hint = "" if fits is None else (
+        f"; views {fits}× smaller a side ({scene.W // fits}×{scene.H // fits}: {option}) "
+        f"need {needed(scene.H // fits, scene.W // fits) / 2**30:.2g} GiB")
+    raise UserError(f"{scene.name}: the fast field's grids for its {scene.W}×{scene.H} views "
+                    f"(a cell per pixel) need about {total / 2**30:.3g} GiB of memory to train, "
+                    f"{available / 2**30:.3g} GiB are available{hint}")
 
 
 def _alpha(scene: Scene, index) -> np.ndarray | None:

@@ -238,3 +238,35 @@ def test_an_object_over_a_uniform_background_stays_an_object(tmp_path):
         Image.fromarray(pixels).save(image)
     scene = load_scene(write_transforms(root, file_poses), split="train")
     assert scene.scene_model is None
+
+
+def test_grids_too_large_for_memory_are_refused_with_the_size_that_fits(tmp_path, capsys,
+                                                                        battery, monkeypatch):
+    """A forward scene's grids have a cell per pixel of its views (full-size phone photos:
+    ~85 GiB to train): refused before anything is allocated or written, naming the views'
+    size and the reduction that fits."""
+    from train import cli, fit_scene
+    from train.presets import PRESETS
+
+    root, _ = write_llff(tmp_path / "llff", n_views=10, factors=(1,))
+    scene = load_scene(root, downscale=1)
+    preset = PRESETS["fast"].replace(n_samples=64)
+    train_idx, _ = fit_scene.check_split(scene, preset, None)
+    config = fit_scene.warped_config(preset, scene, train_idx)
+    full = 2 * sum(np.prod(r) for r in config.resolutions) * fit_scene.GRID_TRAINING_BYTES
+    assert config.resolutions[-1][:2] == pytest.approx((60 * config.half_extent[0],
+                                                        40 * config.half_extent[1]), abs=1)
+    monkeypatch.setattr(fit_scene, "available_memory", lambda: full)
+    fit_scene.check_grid_memory(scene, preset)  # fits
+    monkeypatch.setattr(fit_scene, "available_memory", lambda: full - 1)
+    with pytest.raises(UserError, match=r"60×40 views .* views 2× smaller a side \(30×20: a "
+                                        r"larger --downscale\)"):
+        fit_scene.check_grid_memory(scene, preset)
+
+    monkeypatch.setattr(fit_scene, "available_memory", lambda: 1000)
+    out = tmp_path / "run"
+    battery.refused(capsys, lambda: cli.main(["scene", str(root), "--preset", "fast",
+                                              "--downscale", "1", "--iterations", "1",
+                                              "--out", str(out)]),
+                    str(root), "60×40 views", "GiB are available")
+    assert not out.exists()
