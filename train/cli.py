@@ -38,6 +38,7 @@ from train.llff import is_llff_folder
 from train.masks import apply_masks
 from train.poses_command import add_poses_parser
 from train.procedural import make_procedural_scene
+from train.undistort_command import add_undistort_parser
 
 TRAIN_EXTRA = ("torch", "matplotlib", "skimage", "pycolmap")
 """The [train] extra's modules (pyproject.toml) that the commands import. The plain install
@@ -728,6 +729,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_render_parser(sub)
     _add_eval_parser(sub)
     add_poses_parser(sub, _command)
+    add_undistort_parser(sub, _command)
     _add_make_scene_parser(sub)
     _add_demo_parser(sub)
     return parser

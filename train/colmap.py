@@ -70,7 +70,8 @@ FORWARD_MAX_ANGLE = 45.0
 """Degrees: the largest angle between a camera's viewing direction and the mean one in a
 forward-facing capture (LLFF's captures stay within about 20°; a 360° capture's mean
 direction is short and points nowhere in particular)."""
-UNDISTORT_HINT = "undistort first (colmap image_undistorter / pycolmap.undistort_images)"
+UNDISTORT_HINT = ("undistort first: nerf-train undistort COLMAP_DIR --out NEW_DIR "
+                  "(or colmap image_undistorter)")
 
 
 def is_colmap_folder(path: str | os.PathLike) -> bool:

@@ -111,10 +111,15 @@ def _report(summary: dict, result, prepared, out: Path, seconds: float) -> None:
     undistorted = " (undistorted)" if summary["undistorted"] else ""
     print(f"wrote {out}/: images/{undistorted}, sparse/0, transforms.json, points3D.ply, "
           "colmap/, poses.json")
-    side = max(max(size) for size in prepared.sizes)
+    print(next_hint(out, max(max(size) for size in prepared.sizes)))
+
+
+def next_hint(out: Path, side: int) -> str:
+    """The `next:` line: `nerf-train scene` on the dataset `out`, with the --downscale that
+    brings its views' longer side `side` (px) nearest TRAINING_SIDE."""
     factor = 2 ** round(math.log2(side / TRAINING_SIDE)) if side > 1.5 * TRAINING_SIDE else 1
     downscale = f" --downscale {factor}" if factor > 1 else ""  # ~500 px views train in minutes
-    print(f"next: nerf-train scene {out}{downscale} --out runs/{out.name}")
+    return f"next: nerf-train scene {out}{downscale} --out runs/{out.name}"
 
 
 def _pixels(focals: list[float]) -> str:

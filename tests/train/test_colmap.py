@@ -375,7 +375,7 @@ def test_simple_radial_refused_unless_its_k_is_zero(tmp_path, fmt):
         load_colmap(root)
     message = str(error.value)
     for words in (f"cameras.{fmt}", "SIMPLE_RADIAL", "camera 1", "undistort first",
-                  "image_undistorter", "pycolmap.undistort_images"):
+                  "image_undistorter", "nerf-train undistort COLMAP_DIR --out"):
         assert words in message, message
     assert "\n" not in message
     capture.cameras = [(1, "SIMPLE_RADIAL", W, H, [FX, CX, CY, 0.0])]
