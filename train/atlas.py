@@ -42,6 +42,14 @@ def atlas_tiles(shape) -> tuple[int, int]:
     return down, math.ceil(pairs / down)
 
 
+def atlas_shape(shape, channels: int) -> tuple[int, int, int]:
+    """(2C, 2^a, 2^b): the shape `pair_atlas` gives a grid level of `shape` (D, H, W) with
+    `channels` (C) features, without building it (what the atlas will cost)."""
+    D, H, W = shape
+    down, across = atlas_tiles(shape)
+    return 2 * channels, _power_of_two(down * H), _power_of_two(across * W)
+
+
 def tile_grid(grid: torch.Tensor) -> torch.Tensor:
     """[1, C, (down + 1)·H, across·W]: grid [1, C, D, H, W] as 2D tiles of its depth slices,
     column j holding slices j·down … j·down + down: one more than its pairs (`atlas_tiles`),

@@ -353,7 +353,7 @@ def _run_scene(args) -> int:
     check_split(scene, preset, holdout)  # --holdout, near/far: before writing anything
     if device == "cpu":  # the host's memory (a GPU's is not checked)
         _check_step_memory(scene, preset)
-        check_grid_memory(scene, preset, holdout)
+        check_grid_memory(scene, preset, holdout, args.downscale, world.local_size)
     main = world.is_main()
     out = ensure_dir(args.out) if main else args.out
     ranks = f" × {world.size} ranks" if world.distributed else ""

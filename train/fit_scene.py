@@ -33,6 +33,7 @@ from train.colmap import is_colmap_folder
 from train import distributed
 from train.data import split_views
 from train.distributed import SINGLE, World
+from train.atlas import atlas_shape
 from train.fast import FastConfig, FastField, box_resolutions
 from train.hull import carve_occupancy, fit_box_to_hull
 from train.io import write_json
@@ -521,21 +522,34 @@ def warped_config(preset: ScenePreset, scene: Scene, train_idx=None) -> FastConf
                                resolutions=resolutions)
 
 
-GRID_TRAINING_BYTES = 28
+GRID_TRAINING_BYTES = 16
 """Bytes of memory a fast-field grid entry costs while training: its float32 value, gradient
-and Adam's two moments (16), and the atlases that in-training evaluations look it up through
-(`train.atlas.pair_atlas`: two slices a texel, sides padded to powers of two; 3× the grid on
-fern, 12)."""
+and Adam's two moments. The evaluations' atlases come on top (`grid_training_bytes`)."""
 
 
-def check_grid_memory(scene: Scene, preset: ScenePreset, holdout=None) -> None:
-    """A UserError before anything is allocated or written, where a warped scene's grids (a
+def grid_training_bytes(config: FastConfig) -> int:
+    """Bytes the grids of `config` hold while training: GRID_TRAINING_BYTES an entry, plus the
+    atlases that in-training evaluations look them up through (`train.atlas.pair_atlas`: a
+    slice and the next a texel, sides padded to powers of two; 3× the grid on fern)."""
+    total = 0
+    for level in range(len(config.resolutions)):
+        shape = config.grid_shape(level)
+        total += (GRID_TRAINING_BYTES * config.features * math.prod(shape)
+                  + 4 * math.prod(atlas_shape(shape, config.features)))
+    return total
+
+
+def check_grid_memory(scene: Scene, preset: ScenePreset, holdout=None,
+                      downscale: int | None = None, ranks: int = 1) -> None:
+    """A UserError before anything is allocated or written, where a forward scene's grids (a
     cell per pixel of its views: `warped_config`) would not fit in memory while training,
     naming the views' size and the least power-of-two reduction of it that fits. Full-size
-    phone photos (4032×3024) need ~85 GiB. The grids' share is a lower bound of the run's
-    memory (as `train.cli`'s step check, nothing that fits is refused); other scenes' grids
-    do not grow with the views."""
-    if preset.kind != "fast" or scene.scene_model is None or not scene.scene_model.warped:
+    phone photos (4032×3024) need ~83 GiB. downscale: the one the views were loaded at (the
+    hint names the one to give instead); ranks: the processes on this machine, each holding
+    its own copy. The grids are a lower bound of the run's memory (nothing that fits is
+    refused); object and unbounded scenes' grids do not grow with the views."""
+    model = scene.scene_model
+    if preset.kind != "fast" or model is None or not model.warped or model.contracted:
         return
     train_idx, _ = check_split(scene, preset, holdout)
     config = warped_config(preset, scene, train_idx)
@@ -543,22 +557,25 @@ def check_grid_memory(scene: Scene, preset: ScenePreset, holdout=None) -> None:
     def needed(height: int, width: int) -> int:
         levels = box_resolutions(config.half_extent, height, width, preset.n_samples,
                                  len(config.resolutions))
-        return config.features * sum(math.prod(r) for r in levels) * GRID_TRAINING_BYTES
+        return ranks * grid_training_bytes(dataclasses.replace(config, resolutions=levels))
 
     available = available_memory()
     total = needed(scene.H, scene.W)
     if available is None or total <= available:
         return
-    fits = next((f for f in (2 ** k for k in range(1, 12))
-                 if needed(max(1, scene.H // f), max(1, scene.W // f)) <= available), None)
-    option = ("a larger --downscale" if is_llff_folder(scene.name)
-              or is_colmap_folder(scene.name) else "--size")
-    hint = "" if fits is None else (
-        f"; views {fits}× smaller a side ({scene.W // fits}×{scene.H // fits}: {option}) "
-        f"need {needed(scene.H // fits, scene.W // fits) / 2**30:.2g} GiB")
+    sizes = ((f, max(1, scene.W // f), max(1, scene.H // f))
+             for f in (2 ** k for k in range(1, 12)))
+    fits = next(((f, w, h) for f, w, h in sizes if needed(h, w) <= available), None)
+    hint = ""
+    if fits is not None:
+        f, w, h = fits
+        option = (f"--downscale {(downscale or 1) * f}" if is_llff_folder(scene.name)
+                  or is_colmap_folder(scene.name) else f"--size {w}")
+        hint = f"; {w}×{h} views ({option}) need {needed(h, w) / 2**30:.2g} GiB"
+    copies = f" ({ranks} processes)" if ranks > 1 else ""
     raise UserError(f"{scene.name}: the fast field's grids for its {scene.W}×{scene.H} views "
-                    f"(a cell per pixel) need about {total / 2**30:.3g} GiB of memory to train, "
-                    f"{available / 2**30:.3g} GiB are available{hint}")
+                    f"(a cell per pixel) need about {total / 2**30:.3g} GiB of memory to "
+                    f"train{copies}, {available / 2**30:.3g} GiB are available{hint}")
 
 
 def _alpha(scene: Scene, index) -> np.ndarray | None:

@@ -65,7 +65,9 @@ def run_undistort(args) -> int:
     if not is_colmap_folder(source):
         raise UserError(f"{source}: not a COLMAP folder (it needs images/ and sparse/0/ or "
                         f"sparse/ holding cameras and images, .bin or .txt)")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file; give a new folder as --out")
+    if out.exists() and any(out.iterdir()):
         raise UserError(f"{out}: exists and is not empty; give a new --out (nothing is overwritten)")
     check_folder_writable(out)
     folder = model_folder(source)
@@ -88,18 +90,21 @@ def run_undistort(args) -> int:
             with quiet_colmap():
                 pycolmap.undistort_images(str(scratch), str(folder), str(source / "images"),
                                           image_names=names)
-        except (RuntimeError, ValueError) as error:  # pycolmap's failures, one line
-            raise UserError(f"{source}: COLMAP's undistorter failed: "
-                            f"{str(error).strip().splitlines()[-1]}") from None
+        except (RuntimeError, ValueError, IndexError) as error:  # pycolmap's, in one line
+            lines = str(error).strip().splitlines() or [type(error).__name__]
+            raise UserError(f"{source}: COLMAP's undistorter failed: {lines[-1]}") from None
+        for name in names:  # COLMAP logs an image it cannot read and goes on without it
+            if not (scratch / "images" / name).is_file():
+                raise UserError(f"{source / 'images' / name}: cannot be read as an image")
         (tmp / "sparse").mkdir()
         shutil.move(str(scratch / "sparse"), str(tmp / "sparse" / "0"))
         shutil.move(str(scratch / "images"), str(tmp / "images"))
         shutil.rmtree(scratch)  # stereo/ and the patch-match scripts: not a dataset's
-    undistorted = read_model(out / "sparse" / "0")
+        undistorted = read_model(tmp / "sparse" / "0")
     sizes = sorted({(c.width, c.height) for c in undistorted.cameras.values()})
     was = ", ".join(f"{camera_id} {name}" for camera_id, name in sorted(distorted.items()))
-    print(f"undistort: {len(names)} images of camera(s) {was} -> PINHOLE "
-          f"{', '.join(f'{w}×{h}' for w, h in sizes)} in {time.perf_counter() - start:.1f} s")
+    print(f"undistort: {len(names)} images; camera(s) {was} -> PINHOLE "
+          f"{', '.join(f'{w}×{h}' for w, h in sizes)}; {time.perf_counter() - start:.1f} s")
     print(f"wrote {out}/: images/, sparse/0")
     print(next_hint(out, max(max(size) for size in sizes)))
     return 0

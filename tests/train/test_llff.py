@@ -243,27 +243,38 @@ def test_an_object_over_a_uniform_background_stays_an_object(tmp_path):
 def test_grids_too_large_for_memory_are_refused_with_the_size_that_fits(tmp_path, capsys,
                                                                         battery, monkeypatch):
     """A forward scene's grids have a cell per pixel of its views (full-size phone photos:
-    ~85 GiB to train): refused before anything is allocated or written, naming the views'
-    size and the reduction that fits."""
+    ~83 GiB to train): refused before anything is allocated or written, naming the views'
+    size and the option that fits; an unbounded scene's grids do not grow with its views."""
     from train import cli, fit_scene
     from train.presets import PRESETS
 
-    root, _ = write_llff(tmp_path / "llff", n_views=10, factors=(1,))
+    root, file_poses = write_llff(tmp_path / "llff", n_views=10, factors=(1, 2))
     scene = load_scene(root, downscale=1)
     preset = PRESETS["fast"].replace(n_samples=64)
     train_idx, _ = fit_scene.check_split(scene, preset, None)
     config = fit_scene.warped_config(preset, scene, train_idx)
-    full = 2 * sum(np.prod(r) for r in config.resolutions) * fit_scene.GRID_TRAINING_BYTES
     assert config.resolutions[-1][:2] == pytest.approx((60 * config.half_extent[0],
                                                         40 * config.half_extent[1]), abs=1)
+    full = fit_scene.grid_training_bytes(config)
+    grids = 2 * sum(np.prod(r) for r in config.resolutions)
+    assert grids * fit_scene.GRID_TRAINING_BYTES < full < 3 * grids * fit_scene.GRID_TRAINING_BYTES
     monkeypatch.setattr(fit_scene, "available_memory", lambda: full)
     fit_scene.check_grid_memory(scene, preset)  # fits
+    with pytest.raises(UserError, match=r"\(2 processes\)"):
+        fit_scene.check_grid_memory(scene, preset, ranks=2)  # a copy each
     monkeypatch.setattr(fit_scene, "available_memory", lambda: full - 1)
-    with pytest.raises(UserError, match=r"60×40 views .* views 2× smaller a side \(30×20: a "
-                                        r"larger --downscale\)"):
-        fit_scene.check_grid_memory(scene, preset)
-
+    with pytest.raises(UserError, match=r"60×40 views .* 30×20 views \(--downscale 4\) need"):
+        fit_scene.check_grid_memory(scene, preset, downscale=2)  # loaded at 2 already
+    # the same capture as a transforms.json of its 30×20 views: --size is its option
+    halves = load_scene(write_transforms(root, file_poses), split="train")
+    train_idx, _ = fit_scene.check_split(halves, preset, None)
+    half = fit_scene.grid_training_bytes(fit_scene.warped_config(preset, halves, train_idx))
+    monkeypatch.setattr(fit_scene, "available_memory", lambda: half - 1)
+    with pytest.raises(UserError, match=r"30×20 views .* 15×10 views \(--size 15\)"):
+        fit_scene.check_grid_memory(halves, preset)
     monkeypatch.setattr(fit_scene, "available_memory", lambda: 1000)
+    fit_scene.check_grid_memory(load_scene(root, downscale=1, scene_model="unbounded"), preset)
+
     out = tmp_path / "run"
     battery.refused(capsys, lambda: cli.main(["scene", str(root), "--preset", "fast",
                                               "--downscale", "1", "--iterations", "1",

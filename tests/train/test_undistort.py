@@ -56,7 +56,7 @@ def test_a_distorted_capture_becomes_pinhole_views_the_loader_reads(tmp_path, ca
     out = tmp_path / "pinhole"
     assert cli.main(["undistort", str(source), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "10 images of camera(s) 1 SIMPLE_RADIAL -> PINHOLE" in printed, printed
+    assert "10 images; camera(s) 1 SIMPLE_RADIAL -> PINHOLE" in printed, printed
     assert f"next: nerf-train scene {out}" in printed
     assert sorted(p.name for p in out.iterdir()) == ["images", "sparse"]
 
@@ -86,12 +86,18 @@ def test_bad_inputs_are_one_line_and_write_nothing(tmp_path, capsys, battery):
         assert not out.exists()
 
     refused([str(tmp_path / "nowhere"), "--out", str(out)], "not a COLMAP folder")
+    (source / "images" / capture.names[5]).write_bytes(b"not a picture")
+    refused([str(source), "--out", str(out)], capture.names[5], "cannot be read")
     (source / "images" / capture.names[3]).unlink()
     refused([str(source), "--out", str(out)], capture.names[3], "missing")
     pinhole, pinhole_capture = distorted_folder(tmp_path / "pinhole")
     pinhole_capture.cameras = [(1, "PINHOLE", W, H, [F, F, CX, CY])]
     write_model(pinhole / "sparse" / "0", pinhole_capture, "bin")
     refused([str(pinhole), "--out", str(out)], "no distortion", "PINHOLE")
+    out.write_text("a file")
+    battery.refused(capsys, lambda: cli.main(["undistort", str(pinhole), "--out", str(out)]),
+                    "is a file")
+    out.unlink()
     out.mkdir()
     (out / "keep.txt").write_text("mine")
     battery.refused(capsys, lambda: cli.main(["undistort", str(pinhole), "--out", str(out)]),
