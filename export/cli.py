@@ -57,6 +57,11 @@ def build_parser() -> OneLineArgumentParser:
                         help="ONNX opset (default: the exporter's, 20 with torch 2.13; "
                              "18 and newer work, older ones only where onnx's version "
                              "converter succeeds; an opset that is not reached is an error)")
+    parser.add_argument("--lookup", choices=("atlas", "3d"), default=None,
+                        help="the fast field's grid lookup in the graph: atlas (default: 2D "
+                             "lookups, ~25 %% faster in onnxruntime, its atlases ~2.5× the "
+                             "file's size in memory once loaded) or 3d (one 3D GridSample a "
+                             "level: for the browser viewer when the atlases would not fit)")
     parser.add_argument("--check", action="store_true",
                         help="run onnx.checker, then compare onnxruntime with torch on random "
                              "and real inputs (atol = rtol = 1e-5)")
@@ -162,7 +167,7 @@ def _export(args, output: Path, quiet: bool) -> int:
                         'install ".[train]")') from None
 
     start = time.perf_counter()
-    onnx_export.export_checkpoint(args.checkpoint, output, args.opset)
+    onnx_export.export_checkpoint(args.checkpoint, output, args.opset, args.lookup)
     seconds = time.perf_counter() - start
     if not quiet:
         metadata = read_metadata(output)
@@ -172,6 +177,7 @@ def _export(args, output: Path, quiet: bool) -> int:
     if not args.check:
         return 0
     model = onnx_export.build_model(onnx_export.load_checkpoint(args.checkpoint), args.checkpoint)
+    model = onnx_export.set_lookup(model, args.lookup, str(args.checkpoint))  # torch's, alike
     return _check(parity, model, output, args.chunk, args.provider)
 
 

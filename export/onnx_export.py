@@ -63,7 +63,7 @@ def graph_module(model: nn.Module, kind: str) -> nn.Module:
     if not hasattr(model, needed):
         raise UserError(f"{type(model).__name__} has no {needed}(): cannot export kind {kind!r}")
     model = copy.deepcopy(model).to(device="cpu", dtype=torch.float32).eval()
-    if hasattr(model, "store_tiles_for_export"):  # the fast field: its grids as atlas tiles
+    if getattr(model, "lookup", None) == "atlas":  # the fast field: its grids as atlas tiles
         model.store_tiles_for_export()
     return ImageGraph(model) if kind == IMAGE_KIND else SceneGraph(model)
 
@@ -184,13 +184,30 @@ def export_model(
 
 
 def export_checkpoint(checkpoint_path: str | os.PathLike, out_path: str | os.PathLike,
-                      opset: int | None = None) -> Path:
-    """Load a checkpoint, rebuild its model and export it (see `export_model`)."""
+                      opset: int | None = None, lookup: str | None = None) -> Path:
+    """Load a checkpoint, rebuild its model and export it (see `export_model`); lookup: the
+    fast field's grid lookup in the graph (`set_lookup`)."""
     payload = load_checkpoint(checkpoint_path)
-    model = build_model(payload, checkpoint_path)
+    model = set_lookup(build_model(payload, checkpoint_path), lookup, str(checkpoint_path))
     return export_model(
         model, payload["kind"], payload.get("render_config") or {}, payload.get("metrics") or {},
         out_path, opset, iteration=payload.get("iteration"), source=str(checkpoint_path),
     )
 
 
+LOOKUPS = ("atlas", "3d")
+
+
+def set_lookup(model: nn.Module, lookup: str | None, source: str) -> nn.Module:
+    """`model` with its grids looked up by `lookup` (`train.fast.FastField.lookup`: "atlas"
+    or "3d") in the graph and in torch's reference; None keeps the model's own. UserError
+    for a model without grids."""
+    if lookup is None:
+        return model
+    if lookup not in LOOKUPS:
+        raise UserError(f"--lookup must be one of {', '.join(LOOKUPS)}, got {lookup!r}")
+    if not hasattr(model, "lookup"):
+        raise UserError(f"--lookup {lookup}: {source} is a {type(model).__name__}, which has no "
+                        f"grids to look up (only the fast field has)")
+    model.lookup = lookup
+    return model

@@ -10,44 +10,10 @@ bilinear 2D GridSample a level and a lerp along z (`atlas_lookup`).
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 
-
-def _power_of_two(n: int) -> int:
-    return 1 << max(0, math.ceil(math.log2(n)))
-
-
-def atlas_tiles(shape) -> tuple[int, int]:
-    """(tiles down a column, columns) of the atlas of a grid level of `shape` (D, H, W): one
-    H × W tile per pair of neighbouring depth slices, column by column, in an atlas whose
-    sides are powers of two (zeros beyond the tiles) and whose area is the least such.
-
-    Why powers of two: onnxruntime and torch turn a normalised position n into a texel
-    position with different float32 steps, ((n + 1)·S − 1)/2 and (n + 1)·S/2 − 0.5; with the
-    side S a power of two both are exact after the one rounding of n + 1 that they share,
-    so the two agree to the bit on where a point lies (else by ~10⁻³ texel on fern's finest
-    level, which its σ turns into a 10⁻³ relative difference)."""
-    D, H, W = shape
-    pairs = max(D - 1, 1)
-
-    def area(down: int) -> tuple[int, int]:
-        width = _power_of_two(math.ceil(pairs / down) * W)
-        height = _power_of_two(down * H)
-        return width * height, abs(width - height)
-
-    down = min(range(1, pairs + 1), key=area)
-    return down, math.ceil(pairs / down)
-
-
-def atlas_shape(shape, channels: int) -> tuple[int, int, int]:
-    """(2C, 2^a, 2^b): the shape `pair_atlas` gives a grid level of `shape` (D, H, W) with
-    `channels` (C) features, without building it (what the atlas will cost)."""
-    D, H, W = shape
-    down, across = atlas_tiles(shape)
-    return 2 * channels, _power_of_two(down * H), _power_of_two(across * W)
+from export.format.atlas import atlas_shape, atlas_tiles, power_of_two  # noqa: F401
 
 
 def tile_grid(grid: torch.Tensor) -> torch.Tensor:
@@ -68,7 +34,7 @@ def pair_atlas(tiles: torch.Tensor, H: int) -> torch.Tensor:
     sides that are powers of two (`atlas_tiles`): channels 0…C−1 the slice of each tile,
     C…2C−1 the slice after it (the tiles H rows lower)."""
     rows, width = tiles.shape[-2] - H, tiles.shape[-1]
-    tiles = F.pad(tiles, (0, _power_of_two(width) - width, 0, _power_of_two(rows) - rows))
+    tiles = F.pad(tiles, (0, power_of_two(width) - width, 0, power_of_two(rows) - rows))
     return torch.cat((tiles[:, :, :-H], tiles[:, :, H:]), dim=1)
 
 

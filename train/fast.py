@@ -137,6 +137,11 @@ class FastField(nn.Module):
         self.register_buffer("occupancy_density", torch.zeros(G, G, G))
         self.register_buffer("occupancy", torch.ones(G, G, G, dtype=torch.bool))
         self._atlas_cache = None  # (the grids' identity and version, their atlases)
+        self.lookup = "atlas"
+        """How a trained model looks its grids up (the exported graph and eval renders):
+        "atlas" (`train.atlas`, ~25 % faster in onnxruntime, its atlases ~2.5× the grids'
+        memory once loaded) or "3d" (one 3D GridSample a level, training's own: what
+        onnxruntime-web can load for grids past ~1 GiB; `nerf-export --lookup`)."""
 
     # -- field ------------------------------------------------------------------------
     def normalise(self, points: torch.Tensor) -> torch.Tensor:
@@ -152,13 +157,14 @@ class FastField(nn.Module):
         trained model) look the grids up through their atlases (`atlas_lookup`), so that
         onnxruntime and torch compute the same thing; training and anything that needs a
         gradient use the 3D lookup (`_lookup`)."""
-        if known is None and torch.compiler.is_exporting():
+        atlas = getattr(self, "lookup", "atlas") == "atlas"  # (checkpoints pickled before it)
+        if known is None and atlas and torch.compiler.is_exporting():
             atlases = []
             for level, g in enumerate(self.grids):  # the stored tiles, else the grid's
                 tiles = getattr(self, f"export_tiles_{level}", None)
                 atlases.append(pair_atlas(tile_grid(g) if tiles is None else tiles, g.shape[-2]))
             return atlas_lookup(x, atlases, self._shapes())
-        if known is None and not self.training and not torch.is_grad_enabled():
+        if known is None and atlas and not self.training and not torch.is_grad_enabled():
             return atlas_lookup(x, self._atlases(), self._shapes())
         lookup = self._lookup if known is None else (lambda x, grids: known)
         if torch.is_grad_enabled() and not x.requires_grad and self.grids[0].requires_grad \

@@ -25,12 +25,15 @@ from __future__ import annotations
 import functools
 import http.server
 import json
+import math
+import re
 import shutil
 import socketserver
 from pathlib import Path
 
 import onnx
 
+from export.format.atlas import atlas_shape
 from export.format.errors import UserError, atomic_folder
 from export.format.metadata import IMAGE_KIND
 from export.format.runtime import read_metadata
@@ -49,6 +52,48 @@ and the WASM heap), and browsers cap a tab's WASM memory at 2–4 GiB."""
 SCENE_KEYS = ("height", "width", "intrinsics", "poses", "near", "far", "n_samples",
               "background", "scene_model", "data_from_world", "occupancy", "scene_center",
               "scene_radius")
+
+
+MAX_WEB_MEMORY = 3 << 30
+"""The most that loading a model may take in onnxruntime-web's WASM heap (which holds at most
+4 GiB; a chunk's activations and the runtime need the rest): the file's bytes, its weights and
+the atlases an atlas export builds from its grid tiles while it loads (`web_memory`). A fern
+model of 1008×756 views exported with atlases (4.2 GiB by this count) stopped the page at its
+first frame with std::bad_alloc; the same model with 3D lookups (1.6 GiB) and fern's 504×378
+model with atlases (1.2 GiB) ran (BENCHMARKS.md, "Session 22")."""
+TILES = re.compile(r"export_tiles_(\d+)$")
+"""An atlas export's grid tiles: one initializer a level (`FastField.store_tiles_for_export`)."""
+
+
+def web_memory(proto, metadata: dict, size: int) -> tuple[int, int]:
+    """(bytes that loading the model takes in onnxruntime-web: the file, its initializers, and
+    the atlases built from its tiles; of them, the atlases'), from the graph's initializer
+    shapes and the metadata's grid shapes, without reading any weight."""
+    config = metadata.get("model_config", {})
+    weights = atlases = 0
+    for tensor in proto.graph.initializer:
+        itemsize = onnx.helper.tensor_dtype_to_np_dtype(tensor.data_type).itemsize
+        weights += itemsize * math.prod(tensor.dims)
+        level = TILES.search(tensor.name)
+        if level is not None:
+            r = config["resolutions"][int(level.group(1))]
+            x, y, z = (r, r, r) if isinstance(r, int) else r
+            atlases += itemsize * math.prod(atlas_shape((z, y, x), config["features"]))
+    return size + weights + atlases, atlases
+
+
+def check_web_memory(model: Path, proto, metadata: dict, size: int) -> None:
+    """UserError where loading `model` in the browser would not fit (MAX_WEB_MEMORY), naming
+    the re-export that would, for an atlas export."""
+    needed, atlases = web_memory(proto, metadata, size)
+    if needed <= MAX_WEB_MEMORY:
+        return
+    hint = (f" (its grid tiles become {atlases / 2**30:.1f} GiB of atlases as it loads); "
+            f"export it for the browser with nerf-export CHECKPOINT --lookup 3d, which keeps "
+            f"the grids as they are" if atlases else "")
+    raise UserError(f"{model}: onnxruntime-web would need about {needed / 2**30:.1f} GiB to "
+                    f"load it, more than a browser's WebAssembly memory holds (at most "
+                    f"{MAX_WEB_MEMORY / 2**30:.0f} GiB here){hint}")
 
 
 def runtime_files() -> list[Path]:
@@ -85,7 +130,9 @@ def write_site(model: str | Path, site: str | Path, overwrite: bool = False) -> 
         raise UserError(f"{model}: {size / 2**20:.1f} MiB is more than a browser tab holds "
                         f"(the page keeps the model twice; at most {MAX_MODEL_BYTES / 2**20:.0f} "
                         "MiB)")
-    ir_version = onnx.load(str(model), load_external_data=False).ir_version
+    proto = onnx.load(str(model), load_external_data=False)
+    ir_version = proto.ir_version
+    check_web_memory(model, proto, metadata, size)
     if ir_version > MAX_IR_VERSION:
         raise UserError(f"{model}: ONNX IR version {ir_version}; the pinned onnxruntime-web reads "
                         f"up to {MAX_IR_VERSION} (re-export it with this project's nerf-export)")

@@ -7,6 +7,7 @@
     posefile     the course-format .npz: one reader, one writer
     metadata     the ONNX model's metadata: format version, kinds, graph names, keys; build, decode
     occupancy    the occupancy bitfield: pack, unpack, look up
+    atlas        the fast field's atlas layout (tiles, shapes), what loading one costs
     runtime      open_model: the onnxruntime session, providers, int8
 
 Nothing here imports torch, train/ or viewer/ (numpy and the standard library; onnxruntime only

@@ -291,6 +291,38 @@ def test_a_fast_field_exports_its_grids_as_atlas_tiles_within_the_parity_contrac
     np.testing.assert_allclose(sigma, sigma_ref.numpy(), atol=ATOL, rtol=RTOL)
 
 
+def test_lookup_3d_exports_the_grids_as_they_are_and_passes_the_check(tmp_path, capsys, battery):
+    """`nerf-export --lookup 3d`: every level a 3D GridSample on the grid itself (what the
+    browser can load when an atlas export's atlases would not fit), within the parity check
+    against torch's own 3D lookup; a model without grids refuses the option by name."""
+    from export import cli
+
+    torch.manual_seed(0)
+    field = FastField(FastConfig(radius=(0.9, 1.1, 1.0), occupancy_resolution=8,
+                                 resolutions=(8, (60, 44, 70), (96, 80, 33))))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.uniform_(-1.0, 1.0)
+    save_checkpoint(tmp_path / "checkpoint.pt", kind="fast", model=field,
+                    render_config=scene_render_config(), iteration=1)
+    out = tmp_path / "model.onnx"
+    assert cli.main([str(tmp_path / "checkpoint.pt"), "-o", str(out), "--lookup", "3d",
+                     "--check"]) == 0
+    assert "parity: ok" in capsys.readouterr().out
+    graph = onnx.load(out).graph
+    stored = {t.name: tuple(t.dims) for t in graph.initializer}
+    assert not any("export_tiles" in name for name in stored)
+    grids = [dims for dims in stored.values() if len(dims) == 5]
+    assert sorted(grids) == sorted(tuple(g.shape) for g in field.grids)
+    assert sum(node.op_type == "GridSample" for node in graph.node) == len(field.grids)
+
+    course = tmp_path / "course.pt"
+    save_checkpoint(course, kind="nerf", model=NerfMLP(NerfConfig(width=8, depth=2)),
+                    render_config=scene_render_config(), iteration=1)
+    battery.refused(capsys, lambda: cli.main([str(course), "-o", str(tmp_path / "c.onnx"),
+                                              "--lookup", "3d"]), "--lookup 3d", "no grids")
+
+
 @pytest.mark.parametrize(("width", "alike"), [(8192, True), (5166, False)])
 def test_torch_and_onnxruntime_place_points_alike_in_an_atlas_whose_sides_are_powers_of_two(
         width, alike):

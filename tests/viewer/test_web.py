@@ -310,6 +310,54 @@ def test_a_model_too_large_for_a_tab_is_refused_up_front(sites, tmp_path, capsys
     assert not (tmp_path / "s").exists()
 
 
+def test_an_atlas_export_too_large_to_load_is_refused_naming_the_3d_export(
+        tmp_path, capsys, battery, monkeypatch):
+    """What loading takes in onnxruntime-web's heap: the file, its weights and the atlases an
+    atlas export builds from its tiles (a 1008×756 fern model: 4.2 GiB, std::bad_alloc at
+    the first frame). Over the limit the site is refused naming `--lookup 3d`; the count is
+    checked against the file's initializers and the atlas shapes of its tiled levels."""
+    import dataclasses
+
+    import onnx
+
+    from export.format.atlas import atlas_shape
+    from export.format.runtime import read_metadata
+    from train.checkpoint import build_model, load_checkpoint
+    from train.fast import FastField
+    from viewer import site
+
+    source = forward_model(tmp_path).with_suffix(".pt")  # small levels: no tiles kept
+    payload = load_checkpoint(source)
+    small = build_model(payload, source)
+    field = FastField(dataclasses.replace(small.config, resolutions=(4, (60, 44, 70))))
+    model = tmp_path / "tiled.onnx"
+    save_checkpoint(tmp_path / "tiled.pt", kind="fast", model=field,
+                    render_config=payload["render_config"], iteration=0)
+    export_checkpoint(tmp_path / "tiled.pt", model)
+    proto = onnx.load(str(model))
+    metadata = read_metadata(model)
+    size = model.stat().st_size
+    needed, atlases = site.web_memory(proto, metadata, size)
+    weights = sum(onnx.numpy_helper.to_array(t).nbytes for t in proto.graph.initializer)
+    config = metadata["model_config"]
+    levels = [int(t.name.rsplit("_", 1)[1]) for t in proto.graph.initializer
+              if "export_tiles_" in t.name]
+    assert levels == [1]  # the large level's tiles
+
+    def grid_shape(r):  # FastConfig.grid_shape: (x, y, z) cells -> (D, H, W)
+        return (r, r, r) if isinstance(r, int) else tuple(r[::-1])
+
+    expected = sum(4 * int(np.prod(atlas_shape(grid_shape(config["resolutions"][i]),
+                                               config["features"]))) for i in levels)
+    assert (needed, atlases) == (size + weights + expected, expected)
+    monkeypatch.setattr(site, "MAX_WEB_MEMORY", needed - 1)
+    battery.refused(capsys, lambda: cli.main([str(model), "--web", str(tmp_path / "s")]),
+                    "tiled.onnx", "onnxruntime-web would need", "--lookup 3d")
+    assert not (tmp_path / "s").exists()
+    monkeypatch.setattr(site, "MAX_WEB_MEMORY", needed)
+    assert cli.main([str(model), "--web", str(tmp_path / "s")]) == 0
+
+
 def test_renders_asked_at_once_each_get_their_own_frame(browser, sites):
     """The API's frames while the window refines and while another is asked: one at a time
     (they share the session and the buffers), none cancelled, each its own camera."""
