@@ -155,8 +155,8 @@ class FastField(nn.Module):
 
         The exported graph and the evaluating model (eval mode, no grad: every render of a
         trained model) look the grids up through their atlases (`atlas_lookup`), so that
-        onnxruntime and torch compute the same thing; training and anything that needs a
-        gradient use the 3D lookup (`_lookup`)."""
+        onnxruntime and torch compute the same thing; training, anything that needs a
+        gradient, and a field whose `lookup` is "3d" use the 3D lookup (`_lookup`)."""
         atlas = getattr(self, "lookup", "atlas") == "atlas"  # (checkpoints pickled before it)
         if known is None and atlas and torch.compiler.is_exporting():
             atlases = []

@@ -35,13 +35,14 @@ def forward_cameras(n: int = 4) -> tuple[np.ndarray, np.ndarray]:
     return poses, K
 
 
-def slab_field(scene_model, poses, K, height: int, width: int) -> FastField:
+def slab_field(scene_model, poses, K, height: int, width: int,
+               resolutions=(4, (8, 6, 5))) -> FastField:
     """A random fast field over the NDC box of these cameras (seed 0), its occupancy grid
     carved to a slab: nothing in the nearest third of NDC z, so skipping has work to do."""
     center, half = warped_box(scene_model, poses, np.stack([K] * len(poses)), height, width,
                               0.0, 1.0)
     torch.manual_seed(0)
-    field = FastField(FastConfig(center=center, radius=half, resolutions=(4, (8, 6, 5)),
+    field = FastField(FastConfig(center=center, radius=half, resolutions=resolutions,
                                  occupancy_resolution=16))
     with torch.no_grad():
         for grid in field.grids:

@@ -76,7 +76,7 @@ def unbounded_model(folder: Path) -> Path:
     return folder / "unbounded.onnx"
 
 
-def forward_model(folder: Path) -> Path:
+def forward_model(folder: Path, resolutions=(4, (8, 6, 5))) -> Path:
     """A random fast field over a forward-facing capture's NDC box, its occupancy carved to a
     slab (skipping has work to do), with a data frame that is not the model's."""
     H, W, n = 16, 20, 3
@@ -84,7 +84,7 @@ def forward_model(folder: Path) -> Path:
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, 0, 3] = np.linspace(-0.2, 0.2, n)
     scene_model = forward_scene_model(K, H, W)
-    field = slab_field(scene_model, poses, K, H, W)
+    field = slab_field(scene_model, poses, K, H, W, resolutions)
     data_from_world = np.diag([2.0, 2.0, 2.0, 1.0])
     data_from_world[:3, 3] = [0.5, -1.0, 3.0]
     render_config = {"near": 0.0, "far": 1.0, "n_samples": 24, "height": H, "width": W,
@@ -316,24 +316,13 @@ def test_an_atlas_export_too_large_to_load_is_refused_naming_the_3d_export(
     atlas export builds from its tiles (a 1008×756 fern model: 4.2 GiB, std::bad_alloc at
     the first frame). Over the limit the site is refused naming `--lookup 3d`; the count is
     checked against the file's initializers and the atlas shapes of its tiled levels."""
-    import dataclasses
-
     import onnx
 
     from export.format.atlas import atlas_shape
     from export.format.runtime import read_metadata
-    from train.checkpoint import build_model, load_checkpoint
-    from train.fast import FastField
     from viewer import site
 
-    source = forward_model(tmp_path).with_suffix(".pt")  # small levels: no tiles kept
-    payload = load_checkpoint(source)
-    small = build_model(payload, source)
-    field = FastField(dataclasses.replace(small.config, resolutions=(4, (60, 44, 70))))
-    model = tmp_path / "tiled.onnx"
-    save_checkpoint(tmp_path / "tiled.pt", kind="fast", model=field,
-                    render_config=payload["render_config"], iteration=0)
-    export_checkpoint(tmp_path / "tiled.pt", model)
+    model = forward_model(tmp_path, resolutions=(4, (60, 44, 70)))  # a level large enough
     proto = onnx.load(str(model))
     metadata = read_metadata(model)
     size = model.stat().st_size
@@ -352,7 +341,7 @@ def test_an_atlas_export_too_large_to_load_is_refused_naming_the_3d_export(
     assert (needed, atlases) == (size + weights + expected, expected)
     monkeypatch.setattr(site, "MAX_WEB_MEMORY", needed - 1)
     battery.refused(capsys, lambda: cli.main([str(model), "--web", str(tmp_path / "s")]),
-                    "tiled.onnx", "onnxruntime-web would need", "--lookup 3d")
+                    "forward.onnx", "onnxruntime-web would need", "--lookup 3d")
     assert not (tmp_path / "s").exists()
     monkeypatch.setattr(site, "MAX_WEB_MEMORY", needed)
     assert cli.main([str(model), "--web", str(tmp_path / "s")]) == 0
