@@ -12,7 +12,7 @@ An occupancy grid (a [G, G, G] bitfield over the same box, a buffer of the modul
 in the checkpoint and the ONNX metadata) marks the cells that can hold density; samples in
 empty cells are skipped while training and rendering.
 
-Length (~510 lines): the field (grids, MLPs, occupancy, TV), the scattered gradient of its
+Length (~520 lines): the field (grids, MLPs, occupancy, TV), the scattered gradient of its
 training lookup and the packed renderer that training and evaluation share; the lookup of a
 trained model, through atlases, is train/atlas.py.
 """
@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from export.format.atlas import grid_shape
 from export.format.conventions import LAST_DELTA
 from export.format.scene_model import SceneModel
 from train.atlas import atlas_lookup, pair_atlas, tile_grid
@@ -74,9 +75,7 @@ class FastConfig:
 
     def grid_shape(self, level: int) -> tuple[int, int, int]:
         """(z, y, x) cells of feature grid `level`: grid_sample's [D, H, W] order."""
-        r = self.resolutions[level]
-        x, y, z = (r, r, r) if isinstance(r, int) else r
-        return z, y, x
+        return grid_shape(self.resolutions[level])
 
     @property
     def half_extent(self) -> tuple[float, float, float]:

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import onnx
 
-from export.format.atlas import atlas_shape
+from export.format.atlas import atlas_shape, grid_shape
 from export.format.errors import UserError, atomic_folder
 from export.format.metadata import IMAGE_KIND
 from export.format.runtime import read_metadata
@@ -76,9 +76,8 @@ def web_memory(proto, metadata: dict, size: int) -> tuple[int, int]:
         weights += itemsize * math.prod(tensor.dims)
         level = TILES.search(tensor.name)
         if level is not None:
-            r = config["resolutions"][int(level.group(1))]
-            x, y, z = (r, r, r) if isinstance(r, int) else r
-            atlases += itemsize * math.prod(atlas_shape((z, y, x), config["features"]))
+            shape = grid_shape(config["resolutions"][int(level.group(1))])
+            atlases += itemsize * math.prod(atlas_shape(shape, config["features"]))
     return size + weights + atlases, atlases
 
 

@@ -7,6 +7,13 @@ from __future__ import annotations
 import math
 
 
+def grid_shape(resolution) -> tuple[int, int, int]:
+    """(D, H, W) = (z, y, x) cells of a grid level whose resolution is a number (a cube) or
+    (x, y, z) cells, as `FastConfig.resolutions` and the ONNX metadata's model_config hold it."""
+    x, y, z = (resolution,) * 3 if isinstance(resolution, int) else resolution
+    return int(z), int(y), int(x)
+
+
 def power_of_two(n: int) -> int:
     """The least power of two ≥ n (1 for n ≤ 1)."""
     return 1 << max(0, math.ceil(math.log2(n))) if n > 1 else 1
