@@ -1,4 +1,5 @@
-"""Settings that make the CPU training loops fast and steady: the allocator, matmul precision."""
+"""Settings that make the CPU training loops fast and steady: the allocator, the device, matmul
+precision."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import ctypes
 import sys
 
 import torch
+
+from export.format.errors import UserError
 
 PRECISIONS = ("auto", "fp32", "bf16")
 """auto: bf16 where the hardware multiplies bf16 natively (AMX or AVX512-BF16 on a CPU, any
@@ -48,6 +51,25 @@ def bf16_is_native(device: str | torch.device) -> bool:
     if device.type == "cpu":
         return torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
     return False
+
+
+def resolve_device(device: str) -> str:
+    """The `--device` option's device: auto → cuda where CUDA is available, else cpu; cuda[:N]
+    refused where it is not, anything else refused by name."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {device}: CUDA is not available on this machine")
+    if device not in ("cpu",) and not device.startswith("cuda"):
+        raise UserError(f"--device must be auto, cpu or cuda[:N], got {device!r}")
+    return device
+
+
+def precision_note(precision: str, device: str) -> str:
+    """"fp32", "bf16", or "auto → fp32" naming what auto chose on this device (for the
+    commands' first line)."""
+    chosen = resolve_precision(precision, device)
+    return chosen if chosen == precision else f"{precision} → {chosen}"
 
 
 def resolve_precision(precision: str, device: str | torch.device) -> str:
