@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -53,16 +54,22 @@ def scene_file(tmp_path_factory) -> Path:
 STARTUP_ABORT = "terminate called without an active exception"
 """What rank 1 of the resumed `--nproc 2` launch printed when it aborted (SIGABRT) ~3 s after
 the launch, in 2 of 5 full CI runs of session 22 and in none of 9 runs of this file alone; the
-cause is not found (the message is C++'s for a thread destroyed while it runs). A launch that
-dies so is run once more, and says so; any other failure, or a second one, fails the test."""
+cause is not found (the message is C++'s for a thread destroyed while it runs; none in 54 more
+launches of it alone, beside two busy loops, in session 23). A launch that dies so is run once
+more, and says so in a warning (pytest's summary shows it) with the first launch's stderr; the
+workers run with Python's faulthandler, so that it shows where each thread was when the abort
+came. Any other failure, or a second one, fails the test."""
 
 
 def nerf_train(*args, env=None, **kwargs) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "train", "scene", *map(str, args)]
+    env = {**(os.environ if env is None else env), "PYTHONFAULTHANDLER": "1"}
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120,
                           env=env, **kwargs)
     if done.returncode != 0 and STARTUP_ABORT in done.stderr and "SIGABRT" in done.stderr:
-        print(f"a worker aborted at start-up ({STARTUP_ABORT!r}); launching once more")
+        # a warning, not a print: pytest -q shows it in its summary even when the retry passes
+        warnings.warn(f"a worker aborted at start-up ({STARTUP_ABORT!r}); launching once "
+                      f"more. Its stderr:\n{done.stderr[-6000:]}")
         done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120,
                               env=env, **kwargs)
     return done
