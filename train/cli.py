@@ -167,11 +167,11 @@ def _add_eval_parser(sub) -> None:
     p = _command(sub, "eval", _run_eval,
                  "PSNR and SSIM of a checkpoint or an exported .onnx on a split's views")
     p.add_argument("model", type=Path, help="checkpoint.pt, or an exported .onnx")
-    p.add_argument("data", help="the scene: nerf_synthetic folder, transforms.json, .npz or "
-                   "'procedural'")
+    p.add_argument("data", help="the scene: an LLFF folder, a COLMAP folder, a nerf_synthetic "
+                   "folder, a transforms.json, a .npz or 'procedural'")
     p.add_argument("--split", help="views to score: test (default where the data has one, "
-                   "else all), val, train, all, or a join such as train+val; LLFF: test is "
-                   "every 8th view")
+                   "else all), val, train, all, or a join such as train+val; LLFF and COLMAP "
+                   "folders: test is every 8th view")
     p.add_argument("--size", type=positive_int,
                    help="render and score at this width (default: the views' own)")
     p.add_argument("--downscale", type=positive_int, metavar="N",

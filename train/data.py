@@ -125,7 +125,7 @@ def load_scene(
                                scale=scale, scene_model=scene_model)
     if split not in (None, ALL):
         raise UserError(f"--split {split}: {path} has one set of views (splits belong to "
-                        f"nerf_synthetic folders and transforms.json files)")
+                        f"nerf_synthetic, LLFF and COLMAP folders and transforms.json files)")
     if str(path_or_name) == PROCEDURAL_NAME and not path.exists():
         if size is not None:
             check_size_memory(PROCEDURAL_NAME, 100, size, size, size)  # its 100 views
@@ -134,15 +134,16 @@ def load_scene(
         return _rescaled(scene, scale)
 
     if not path.exists():
-        raise UserError(f"{path}: no such file or folder (expected a scene .npz, a "
-                        f"nerf_synthetic folder, a transforms.json or '{PROCEDURAL_NAME}')")
+        raise UserError(f"{path}: no such file or folder (expected an LLFF or COLMAP folder, "
+                        f"a nerf_synthetic folder, a transforms.json, a scene .npz or "
+                        f"'{PROCEDURAL_NAME}')")
     if path.is_dir():
         return load_transforms(path, split=split, size=size, background=background_rgb,
                                scale=scale)  # says what a scene folder needs
     if path.suffix.lower() == ".npz":
         return _rescaled(load_npz(path, size=size, background=background_rgb), scale)
-    raise UserError(f"{path}: not a scene (expected a .npz file, a nerf_synthetic folder, a "
-                    f"transforms.json, or '{PROCEDURAL_NAME}')")
+    raise UserError(f"{path}: not a scene (expected an LLFF or COLMAP folder, a nerf_synthetic "
+                    f"folder, a transforms.json, a .npz file or '{PROCEDURAL_NAME}')")
 
 
 def load_npz(

@@ -35,8 +35,9 @@ FROM_PRESET = " (default: from --preset)"
 def add_scene_parser(sub, command) -> None:
     """Add `scene` to the subparsers `sub`; `command(sub, name, run, help)` makes the parser."""
     p = command(sub, "scene", run_scene, "train a NeRF on a scene (handout part 2)")
-    p.add_argument("data", help="scene .npz, nerf_synthetic folder, transforms.json (or its "
-                   "folder), or 'procedural'")
+    p.add_argument("data", help="the scene: an LLFF folder (poses_bounds.npy), a COLMAP "
+                   "folder (sparse/0/), a nerf_synthetic folder, a transforms.json (or its "
+                   "folder), a scene .npz, or 'procedural'")
     p.add_argument("--preset", choices=sorted(PRESETS),
                    help="training recipe (default: course; with --resume: the checkpoint's); "
                         "options below override its fields")
@@ -176,10 +177,11 @@ def _add_scene_run_arguments(p) -> None:
 
 
 def run_scene(args) -> int:
-    """Train a NeRF. DATA is a course-format .npz, a tiny_nerf .npz, a nerf_synthetic
-    folder (transforms_{train,val,test}.json + PNGs), a nerfstudio or instant-ngp
-    transforms.json (or its folder) or 'procedural' (the built-in scene). Writes
-    checkpoint.pt, psnr.png, test_view.png and metrics.json to --out.
+    """Train a NeRF. DATA is an LLFF folder (poses_bounds.npy + images/, images_N/), a
+    COLMAP folder (sparse/0/ + images/), a nerf_synthetic folder
+    (transforms_{train,val,test}.json + PNGs), a nerfstudio or instant-ngp transforms.json
+    (or its folder), a course-format or tiny_nerf .npz, or 'procedural' (the built-in scene).
+    Writes checkpoint.pt, psnr.png, test_view.png and metrics.json to --out.
 
     Runs never overwrite each other: an --out folder that holds a checkpoint.pt is refused
     unless --resume (continue it) or --overwrite (replace it). checkpoint.pt is written before

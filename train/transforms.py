@@ -203,7 +203,8 @@ def _layout(path: Path) -> tuple[str, dict[str, Path]]:
         if not files:
             contents = "empty folder" if not any(path.iterdir()) else "folder"
             raise UserError(f"{path}: no transforms_train.json or transforms.json in {contents} "
-                            f"(not a nerf_synthetic or nerfstudio scene)")
+                            f"(not a nerf_synthetic or nerfstudio scene), no poses_bounds.npy "
+                            f"(LLFF) and no sparse/0/ (COLMAP)")
         return "nerf_synthetic", files
     if not path.is_file():
         raise UserError(f"{path}: no such file or folder")

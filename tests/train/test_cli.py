@@ -185,3 +185,16 @@ def test_help_shows_every_default_and_that_scene_flags_default_to_the_preset():
                  "precision", "chunk", "width", "background_opacity", "pixel_jitter",
                  "tv_weight", "seed", "perturb", "render_oversampling"):
         assert scene[dest].default is None and "(default: from --preset" in scene[dest].help, dest
+
+
+def test_help_and_a_missing_path_name_every_kind_of_data():
+    """A person with an LLFF or COLMAP capture learns from --help (and from a mistyped path)
+    that it is read, as every other source is."""
+    commands = _subcommands()
+    for name in ("scene", "eval"):
+        text = " ".join(commands[name].format_help().split())
+        for source in ("LLFF", "COLMAP", "nerf_synthetic", "transforms.json", ".npz",
+                       "procedural"):
+            assert text.count(source) >= 1, (name, source)
+        data = next(a for a in commands[name]._actions if a.dest == "data")
+        assert "LLFF" in data.help and "COLMAP" in data.help, name

@@ -439,3 +439,13 @@ def test_splits_belong_to_transforms_sources(tmp_path):
     with pytest.raises(UserError, match="--split test: procedural has one set of views"):
         load_scene("procedural", size=4, split="test")
     assert load_scene("procedural", size=4, split="all").n_views == 100
+
+
+def test_a_path_that_is_no_scene_names_every_kind_of_data(tmp_path):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "notes.txt").write_text("")
+    for path in (tmp_path / "missing", tmp_path / "empty", tmp_path / "notes.txt"):
+        with pytest.raises(UserError) as refused:
+            load_scene(path)
+        message = str(refused.value)
+        assert str(path) in message and "LLFF" in message and "COLMAP" in message, message
