@@ -272,9 +272,15 @@ def _check_step_memory(scene, preset) -> None:
     bound of its memory, and nothing that fits is refused."""
     rays = preset.rays_per_batch or scene.H * scene.W
     width = getattr(preset.model, "hidden", getattr(preset.model, "width", 1))
+    if preset.rays_per_batch is None:  # the course recipe: a whole image a step
+        what = f"--preset {preset.name}'s step of one whole {scene.W}×{scene.H} image"
+        remedy = ("train on random rays instead (--rays-per-batch 4096), on smaller views "
+                  "(--size, --downscale) or with the CPU recipe (--preset fast)")
+    else:
+        what = f"a step of {rays} rays"
+        remedy = "ask for fewer (--rays-per-batch) or fewer --samples"
     check_memory(rays * preset.n_samples * width * 8,
-                 f"--samples {preset.n_samples} on {rays} rays per step (--rays-per-batch, "
-                 f"--size) through a {width}-wide MLP")
+                 f"{what} at --samples {preset.n_samples} through a {width}-wide MLP", remedy)
 
 
 def _training_scene(args):

@@ -172,14 +172,15 @@ def available_memory() -> int | None:
         return None
 
 
-def check_memory(needed: int, what: str) -> None:
+def check_memory(needed: int, what: str, remedy: str = "ask for less") -> None:
     """Refuse work up front whose estimated peak memory (`needed` bytes) exceeds what is
     available, instead of a MemoryError (or the OOM killer) after minutes. what: the request,
-    named as the user gave it (e.g. "--width 100000: a 100000×100000 frame")."""
+    named as the user gave it (e.g. "--width 100000: a 100000×100000 frame"); remedy: what
+    to do instead, the options that make it smaller."""
     available = available_memory()
     if available is not None and needed > available:
         raise UserError(f"{what} needs about {needed / 2**30:.3g} GiB of memory, "
-                        f"{available / 2**30:.3g} GiB are available; ask for less")
+                        f"{available / 2**30:.3g} GiB are available; {remedy}")
 
 
 def ensure_dir(path: str | os.PathLike) -> Path:

@@ -505,3 +505,16 @@ def test_make_scene_refuses_a_read_only_folder(root, battery, capsys):
                                               "8"]), str(folder), "Permission denied")
     finally:
         folder.chmod(0o700)
+
+
+def test_a_whole_image_step_too_large_names_the_ways_to_a_smaller_one(scene_npz, battery, capsys,
+                                                                     tmp_path, monkeypatch):
+    # fern at 504×378 under the default (course) preset: 23 GiB a step of whole images; the
+    # refusal said only "ask for less"
+    monkeypatch.setattr("export.format.errors.available_memory", lambda: 1 << 20)
+    for args, fixes in ((["--preset", "course"], ("--rays-per-batch", "--preset fast", "--size")),
+                        (["--preset", "fast"], ("--rays-per-batch", "--samples"))):
+        battery.refused(capsys, lambda: main(["scene", str(scene_npz), "--out",
+                                              str(tmp_path / "run"), "--iterations", "1",
+                                              *args]), "GiB", *fixes)
+    assert not (tmp_path / "run").exists()
