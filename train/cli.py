@@ -31,7 +31,7 @@ from train.colmap import is_colmap_folder
 from train.data import load_scene, save_course_npz
 from train.images import load_image
 from train.io import write_json
-from train.llff import is_llff_folder
+from train.llff import downscale_for_width, is_llff_folder
 from train.poses_command import add_poses_parser
 from train.procedural import make_procedural_scene
 from train.undistort_command import add_undistort_parser
@@ -175,7 +175,9 @@ def _add_eval_parser(sub) -> None:
     p.add_argument("--size", type=positive_int,
                    help="render and score at this width (default: the views' own)")
     p.add_argument("--downscale", type=positive_int, metavar="N",
-                   help="LLFF or COLMAP folder: score its images_N/ views (default: images/)")
+                   help="LLFF or COLMAP folder: score its images_N/ views (or images/ resized "
+                        "N times; default: the N whose views are as wide as the model's "
+                        "training views, said in a note, else images/)")
     p.add_argument("--background", choices=("black", "white"),
                    help="composite renders and images over this colour (default: the model's)")
     p.add_argument("--scale", type=positive_float,
@@ -221,9 +223,13 @@ def _run_eval(args) -> int:
         background = args.background or tuple(metadata.get("background", (0.0, 0.0, 0.0)))
         kind = SceneModel.from_dict(metadata.get("scene_model"), str(args.model)).kind
         # a capture's frame and scale come from its scene model's normalisation, not --scale
-        capture = is_llff_folder(data) or is_colmap_folder(data) or kind != "object"
+        folder = is_llff_folder(data) or is_colmap_folder(data)
+        capture = folder or kind != "object"
+        downscale = args.downscale
+        if folder and downscale is None and args.size is None:
+            downscale = trained_downscale(data, metadata, args.quiet)
         scene = load_scene(args.data, size=args.size, background=background, split=split,
-                           downscale=args.downscale, scene_model=kind,  # the model's own
+                           downscale=downscale, scene_model=kind,  # the model's own
                            scale=args.scale or (None if capture else trained_scale(metadata)))
         result = evaluate_views(render, views_from_scene(scene), progress=not args.quiet)
     finally:
@@ -239,6 +245,21 @@ def _run_eval(args) -> int:
         print(f"the views' cameras and images -> {cameras} (nerf-view MODEL.onnx --headless "
               f"--poses {cameras} renders and scores them)")
     return 0
+
+
+def trained_downscale(data: Path, metadata: dict, quiet: bool = False) -> int | None:
+    """The --downscale of an LLFF or COLMAP folder at which its views are as wide as the
+    model's training views (metadata "width"), said in a note; None (the folder's images/)
+    when none is (`train.llff.downscale_for_width`)."""
+    width = metadata.get("width")
+    found = downscale_for_width(data, int(width)) if width else None
+    if found is None:
+        return None
+    factor, where = found
+    if not quiet:
+        print(f"note: --downscale {factor}: {where} holds the {width}-pixel-wide views the "
+              f"model was trained on (give --downscale or --size for another size)")
+    return None if factor == 1 else factor
 
 
 def write_cameras(scene, metadata: dict, path: Path) -> Path | None:

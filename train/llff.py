@@ -236,6 +236,32 @@ def _image_files(path: Path, downscale: int | None) -> tuple[list[Path], bool]:
                     f"images/ to resize")
 
 
+def downscale_for_width(path: str | os.PathLike, width: int) -> tuple[int, str] | None:
+    """(N, where) such that `--downscale N` loads the views of an LLFF or COLMAP folder (the
+    images/ + images_N/ layout both share) `width` pixels wide: an images_N/ whose first image
+    is that wide, else the whole factor that resizes images/ to it (`box_resize`); None when
+    neither does. where: the folder, for a note. Reads image headers only."""
+    def first_width(folder: Path) -> int | None:
+        files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            return None
+        with Image.open(files[0]) as image:
+            return image.size[0]
+
+    path = Path(path)
+    for folder in sorted(path.glob("images_*")):
+        found = re.fullmatch(r"images_(\d+)", folder.name)
+        if found and folder.is_dir() and first_width(folder) == width:
+            return int(found.group(1)), f"{folder.name}/"
+    full = first_width(path / "images") if (path / "images").is_dir() else None
+    if full is not None and full == width:
+        return 1, "images/"
+    factor = full // width if full is not None and width > 0 else 0
+    if factor > 1 and full // factor == width:
+        return factor, f"images/ resized {factor} times"
+    return None
+
+
 def _nonempty(files: list[Path], folder: Path) -> list[Path]:
     if not files:
         raise UserError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -340,3 +341,32 @@ def test_eval_loads_the_data_at_the_models_training_scale(small_model, tmp_path,
     assert seen == [pytest.approx(1 / 3), 0.5]
     assert cli.trained_scale({}) is None
     assert cli.trained_scale({"data_from_world": scaling(1.0).tolist()}) is None  # old files
+
+
+def test_eval_scores_a_capture_at_the_downscale_the_model_trained_at(tmp_path, capsys):
+    """A model trained with --downscale 2 on an LLFF folder is scored on images_2/ without
+    being told (a note says so); images/ alone is resized to it; --downscale still wins."""
+    from tests.train.test_llff import FULL_W, write_llff
+    from train.cli import main
+
+    root, _ = write_llff(tmp_path / "capture", n_views=10, factors=(2,), full=True)
+    run = tmp_path / "run"
+    assert main(["scene", str(root), "--downscale", "2", "--preset", "fast", "--iterations",
+                 "1", "--samples", "8", "--out", str(run), "--quiet"]) == 0
+    capsys.readouterr()
+
+    def scored(data, *args):
+        out = tmp_path / f"eval{len(list(tmp_path.glob('eval*')))}"
+        assert main(["eval", str(run / "checkpoint.pt"), str(data), "--out", str(out),
+                     *args]) == 0
+        printed = capsys.readouterr().out
+        widths = {Image.open(p).size[0] for p in (out / "renders").glob("*.png")}
+        return widths, printed
+
+    widths, printed = scored(root)
+    assert widths == {FULL_W // 2} and "note: --downscale 2: images_2/ holds" in printed
+    widths, printed = scored(root, "--downscale", "1")
+    assert widths == {FULL_W} and "note:" not in printed
+    shutil.rmtree(root / "images_2")  # images/ alone: resized twice
+    widths, printed = scored(root)
+    assert widths == {FULL_W // 2} and "images/ resized 2 times" in printed

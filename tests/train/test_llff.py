@@ -13,7 +13,7 @@ from export.format.conventions import pose_to_data_frame
 from export.format.errors import UserError
 from export.format.scene_model import FORWARD, NEAR_PLANE, NEAR_PLANE_MARGIN
 from train.data import load_scene
-from train.llff import llff_split, load_llff
+from train.llff import downscale_for_width, llff_split, load_llff
 
 FULL_H, FULL_W, FOCAL = 40, 60, 50.0
 
@@ -281,3 +281,14 @@ def test_grids_too_large_for_memory_are_refused_with_the_size_that_fits(tmp_path
                                               "--out", str(out)]),
                     str(root), "60×40 views", "GiB are available")
     assert not out.exists()
+
+
+def test_the_downscale_whose_views_have_a_width(tmp_path):
+    root, _ = write_llff(tmp_path / "llff", n_views=2, factors=(2,), full=True)
+    assert downscale_for_width(root, FULL_W // 2) == (2, "images_2/")
+    assert downscale_for_width(root, FULL_W) == (1, "images/")
+    assert downscale_for_width(root, FULL_W // 3) == (3, "images/ resized 3 times")  # 60 // 3
+    assert downscale_for_width(root, 25) is None  # 60 // 2 is 30, 60 // 3 is 20: no factor
+    only, _ = write_llff(tmp_path / "only", n_views=2, factors=(4,))
+    assert downscale_for_width(only, FULL_W // 4) == (4, "images_4/")
+    assert downscale_for_width(only, FULL_W // 2) is None  # no images/ to resize
