@@ -22,7 +22,9 @@ from export.format.errors import UserError, check_memory, ensure_dir
 from export.format.scene_model import SceneModel
 from train import distributed
 from train.checkpoint import MODEL_KINDS, load_checkpoint
+from train.colmap import is_colmap_folder
 from train.data import load_scene
+from train.llff import is_llff_folder
 from train.masks import apply_masks
 from train.perf import PRECISIONS, precision_note, resolve_device
 from train.presets import (PRESETS, SCENE_MODEL_CHANGES, ScenePreset, for_scene_model,
@@ -354,7 +356,8 @@ def _resumed_preset(args, checkpoint: Path, scene):
     if (scene.H, scene.W) != (rc.get("height"), rc.get("width")):
         raise UserError(f"--resume: {checkpoint} was trained at {rc.get('width')}×"
                         f"{rc.get('height')} pixels, {scene.name} loads at {scene.W}×{scene.H}; "
-                        f"give the --size of that run")
+                        f"give the {'--downscale' if capture_folder(scene.name) else '--size'} "
+                        f"of that run")
     holdout = [int(i) for i in rc.get("holdout", [])]
     if args.holdout is not None and sorted(args.holdout) != holdout:
         raise UserError(f"--holdout {args.holdout}: the run holds out views {holdout}; the "
@@ -384,12 +387,23 @@ def _resumed_preset(args, checkpoint: Path, scene):
     return preset.replace(**changes), holdout
 
 
+def capture_folder(path) -> bool:
+    """Whether `path` is an LLFF or COLMAP folder (whose views' size is --downscale's)."""
+    return is_llff_folder(path) or is_colmap_folder(path)
+
+
 def _resume_command(args) -> str:
-    """The command line that continues an interrupted run (its checkpoint has the rest)."""
+    """The command line that continues an interrupted run: every option on how the data
+    loads (the checkpoint has the rest, and refuses a scene loaded otherwise) and the budget."""
     command = ["nerf-train", "scene", str(args.data), "--out", str(args.out), "--resume"]
-    for option in ("size", "scale", "background", "time_budget"):
+    for option, flag in _RESUMED_OPTIONS.items():
         value = getattr(args, option, None)
         if value is not None:
-            command += ["--" + option.replace("_", "-"), f"{value:g}" if isinstance(value, float)
-                        else str(value)]
+            command += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
     return shlex.join(command)
+
+
+_RESUMED_OPTIONS = {"size": "--size", "scale": "--scale", "background": "--background",
+                    "split": "--split", "downscale": "--downscale", "scene_model": "--scene",
+                    "masks": "--masks", "time_budget": "--time-budget"}
+"""argparse name -> the flag `_resume_command` repeats."""

@@ -198,3 +198,24 @@ def test_help_and_a_missing_path_name_every_kind_of_data():
             assert text.count(source) >= 1, (name, source)
         data = next(a for a in commands[name]._actions if a.dest == "data")
         assert "LLFF" in data.help and "COLMAP" in data.help, name
+
+
+def test_the_printed_resume_command_loads_the_scene_as_the_run_did(tmp_path):
+    """An interrupted run prints the command that continues it: every option on how the data
+    loads must be in it (an LLFF run's --downscale was not: fern has no images/, so the
+    printed command failed)."""
+    from train.scene_command import _resume_command
+
+    loading = ("data", "size", "scale", "background", "split", "downscale", "scene_model",
+               "masks")
+    parser = build_parser()
+    given = ["scene", "capture", "--downscale", "8", "--scene", "unbounded", "--masks",
+             str(tmp_path / "masks"), "--split", "all", "--size", "300", "--scale", "0.5",
+             "--background", "white", "--time-budget", "900", "--out", str(tmp_path / "run"),
+             "--preset", "fast"]
+    args = parser.parse_args(given)
+    command = _resume_command(args).split()
+    assert command[:2] == ["nerf-train", "scene"] and "--resume" in command
+    again = parser.parse_args(command[1:])
+    for option in loading + ("out", "time_budget"):
+        assert getattr(again, option) == getattr(args, option), option

@@ -292,3 +292,16 @@ def test_the_downscale_whose_views_have_a_width(tmp_path):
     only, _ = write_llff(tmp_path / "only", n_views=2, factors=(4,))
     assert downscale_for_width(only, FULL_W // 4) == (4, "images_4/")
     assert downscale_for_width(only, FULL_W // 2) is None  # no images/ to resize
+
+
+def test_resuming_at_another_downscale_names_the_option(tmp_path, capsys):
+    from tests.conftest import refused
+    from train.cli import main
+
+    root, _ = write_llff(tmp_path / "llff", n_views=10, factors=(2, 1))
+    run = tmp_path / "run"
+    assert main(["scene", str(root), "--downscale", "2", "--preset", "fast", "--iterations",
+                 "1", "--samples", "8", "--out", str(run), "--quiet"]) == 0
+    capsys.readouterr()
+    refused(capsys, lambda: main(["scene", str(root), "--downscale", "1", "--out", str(run),
+                                  "--resume", "--quiet"]), "30×20", "--downscale")
