@@ -133,7 +133,8 @@ def _add_scene_data_arguments(p) -> None:
                         "per training ray (RGBA data), evaluated and viewed over white")
     p.add_argument("--split", help="views of a nerf_synthetic folder or transforms.json: train, "
                    "val, test, all or a join such as train+val; of an LLFF or COLMAP folder: "
-                   "train, test (every 8th view) or all (default: train where the data has one, else all)")
+                   "train, test (every 8th view) or all (default: train where the data has "
+                   "one, else all)")
     p.add_argument("--scale", type=positive_float,
                    help="scale camera translations (default: 1/3 for nerf_synthetic, else 1)")
     p.add_argument("--downscale", type=positive_int, metavar="N",
