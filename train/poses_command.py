@@ -116,10 +116,13 @@ def _report(summary: dict, result, prepared, out: Path, seconds: float) -> None:
 
 def next_hint(out: Path, side: int) -> str:
     """The `next:` line: `nerf-train scene` on the dataset `out`, with the --downscale that
-    brings its views' longer side `side` (px) nearest TRAINING_SIDE."""
+    brings its views' longer side `side` (px) nearest TRAINING_SIDE, and the CPU recipe for a
+    quarter of an hour (the default preset, the handout's, renders a whole image a step: days
+    on a CPU)."""
     factor = 2 ** round(math.log2(side / TRAINING_SIDE)) if side > 1.5 * TRAINING_SIDE else 1
     downscale = f" --downscale {factor}" if factor > 1 else ""  # ~500 px views train in minutes
-    return f"next: nerf-train scene {out}{downscale} --out runs/{out.name}"
+    return (f"next: nerf-train scene {out}{downscale} --preset fast --time-budget 900 "
+            f"--out runs/{out.name}")
 
 
 def _pixels(focals: list[float]) -> str:

@@ -150,5 +150,7 @@ def test_the_next_step_hint_downscales_large_photos(capsys, tmp_path, side, hint
     result = SfmResult(None, {}, seconds={"map": 1.0}, focal_priors=[(100.0, True)])
     prepared = PreparedImages(["a", "b", "c"], [(side, side * 3 // 4)] * 3, [], [])
     _report(summary, result, prepared, tmp_path / "data", 1.0)
-    assert f"next: nerf-train scene {tmp_path / 'data'}{hint} --out runs/data" in \
-        capsys.readouterr().out
+    # the CPU recipe for ~15 minutes: the default (course) preset is GPU-sized, a whole image
+    # a step
+    assert (f"next: nerf-train scene {tmp_path / 'data'}{hint} --preset fast --time-budget 900 "
+            f"--out runs/data") in capsys.readouterr().out
