@@ -58,10 +58,9 @@ from export.format.scene_model import FORWARD, UNBOUNDED
 from export.format.posefile import composite
 from train.colmap_files import (CAMERA_MODELS, MODEL_IDS, ColmapCamera, ColmapImage, ColmapModel,
                                 model_folder, read_model)
-from train.images import read_image, shows_background
-from train.llff import (IMAGE_SUFFIXES, box_resize, choose_scene_model, forward_scene,
-                        unbounded_scene,
-                        llff_split, object_scene)
+from train.images import IMAGE_SUFFIXES, read_image, shows_background
+from train.llff import (box_resize, choose_scene_model, forward_scene, llff_split, object_scene,
+                        unbounded_scene)
 from train.scene import Scene
 
 NEAR_PERCENTILE = 1.0

@@ -11,6 +11,10 @@ from PIL import Image, UnidentifiedImageError
 from export.format.errors import UserError, atomic_path
 from export.format.posefile import composite, first_line
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+"""The files the scene loaders take for images (photos, views, masks), in the order a name
+given without a suffix tries them (a transforms.json's file_path, a mask's view name)."""
+
 
 def read_image(path: str | os.PathLike, where: str | None = None) -> np.ndarray:
     """[H, W, 3 or 4] float32 in [0, 1], alpha straight (not premultiplied) where the file has

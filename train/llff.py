@@ -38,11 +38,10 @@ from export.format.errors import UserError
 from export.format.scene_model import (FORWARD, OBJECT, UNBOUNDED, SceneModel,
                                        forward_normalisation, forward_scene_model,
                                        unbounded_normalisation)
-from train.images import read_image
+from train.images import IMAGE_SUFFIXES, read_image
 from train.scene import Scene
 
 POSES_FILE = "poses_bounds.npy"
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 TEST_EVERY = 8
 """LLFF's protocol: views 0, 8, 16, … are the test split."""
 SPLITS = ("train", "test", "all")

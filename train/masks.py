@@ -22,11 +22,9 @@ import numpy as np
 from PIL import Image
 
 from export.format.errors import UserError
-from train.images import read_image
-from train.llff import IMAGE_SUFFIXES
+from train.images import IMAGE_SUFFIXES, read_image
 from train.scene import Scene
 
-MASK_SUFFIXES = (".png", ".jpg", ".jpeg")
 NERFSTUDIO_PREFIX = "mask_"
 ASPECT_TOLERANCE = 0.01
 """A mask may have another size than its view (it is resized), not another shape."""
@@ -69,7 +67,7 @@ def mask_path(masks_dir: str | os.PathLike, name: str) -> Path:
     if view.suffix.lower() in IMAGE_SUFFIXES:
         bases.append(view.with_suffix(""))
     for base in bases:
-        candidates = [masks_dir / f"{base}{suffix}" for suffix in MASK_SUFFIXES]
+        candidates = [masks_dir / f"{base}{suffix}" for suffix in IMAGE_SUFFIXES]
         candidates.append(masks_dir / base.parent / f"{NERFSTUDIO_PREFIX}{base.name}.png")
         for candidate in candidates:
             if candidate.is_file():

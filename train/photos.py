@@ -34,8 +34,8 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from export.format.errors import UserError
 from export.format.progress import progress_bar
+from train.images import IMAGE_SUFFIXES
 
-PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm", ".mts")
 MIN_IMAGES = 3
 """Fewer views cannot constrain a reconstruction (two give one relative pose, no check)."""
@@ -73,12 +73,12 @@ def list_photos(folder: str | os.PathLike) -> list[Path]:
         raise UserError(f"{folder}: is neither a folder of photos nor a video "
                         f"({', '.join(VIDEO_SUFFIXES)})")
     entries = sorted(folder.iterdir())
-    photos = [p for p in entries if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES
+    photos = [p for p in entries if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
               and not p.name.startswith(".")]
     if not photos:
         others = [p.name for p in entries if not p.name.startswith(".")][:3]
         found = f" (found: {', '.join(others)}{', …' if len(entries) > 3 else ''})" if others else ""
-        raise UserError(f"{folder}: no photos ({', '.join(PHOTO_SUFFIXES)}){found}")
+        raise UserError(f"{folder}: no photos ({', '.join(IMAGE_SUFFIXES)}){found}")
     if len(photos) < MIN_IMAGES:
         raise UserError(f"{folder}: {len(photos)} photo{'s' if len(photos) > 1 else ''}; "
                         f"structure-from-motion needs at least {MIN_IMAGES} overlapping views")

@@ -51,13 +51,13 @@ import numpy as np
 from export.format.conventions import GL_TO_CV, from_file_intrinsics
 from export.format.errors import UserError, read_json
 from export.format.posefile import check_poses
+from train.images import IMAGE_SUFFIXES
 from train.scene import look_at_point
 
 SPLIT_FILE = "transforms_{}.json"
 SINGLE_FILE = "transforms.json"
 ALL = "all"
 """The split of every frame of a single transforms.json."""
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "OPENCV")
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y")
