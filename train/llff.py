@@ -244,8 +244,11 @@ def downscale_for_width(path: str | os.PathLike, width: int) -> tuple[int, str] 
         files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
         if not files:
             return None
-        with Image.open(files[0]) as image:
-            return image.size[0]
+        try:
+            with Image.open(files[0]) as image:
+                return image.size[0]
+        except (OSError, ValueError):  # not an image: the loader names it, in one line
+            return None
 
     path = Path(path)
     for folder in sorted(path.glob("images_*")):

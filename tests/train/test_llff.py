@@ -305,3 +305,12 @@ def test_resuming_at_another_downscale_names_the_option(tmp_path, capsys):
     capsys.readouterr()
     refused(capsys, lambda: main(["scene", str(root), "--downscale", "1", "--out", str(run),
                                   "--resume", "--quiet"]), "30×20", "--downscale")
+
+
+def test_the_downscale_of_a_folder_whose_first_image_is_broken_is_left_to_the_loader(tmp_path):
+    root, _ = write_llff(tmp_path / "llff", n_views=2, factors=(2,))
+    (root / "images_2" / "IMG_000.png").write_bytes(b"not a png")
+    assert downscale_for_width(root, FULL_W // 2) is None
+    with pytest.raises(UserError, match="IMG_000"):
+        load_scene(root, downscale=2, split="test")  # view 0 is a test view
+
