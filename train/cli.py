@@ -27,11 +27,10 @@ from export.format.errors import (UserError, check_folder_writable, check_memory
                                  check_writable, cli_entry, ensure_dir)
 from export.format.posefile import poses_to_file_frame, write_posed_npz
 from export.format.scene_model import SceneModel
-from train.colmap import is_colmap_folder
-from train.data import load_scene, save_course_npz
+from train.data import capture_kind, load_scene, save_course_npz
 from train.images import load_image
 from train.io import write_json
-from train.llff import downscale_for_width, is_llff_folder
+from train.llff import downscale_for_width
 from train.poses_command import add_poses_parser
 from train.procedural import make_procedural_scene
 from train.undistort_command import add_undistort_parser
@@ -207,7 +206,7 @@ def _run_eval(args) -> int:
     from train.transforms import ALL, default_split, is_transforms_source
 
     data = Path(args.data)
-    split = args.split or ("test" if is_llff_folder(data) or is_colmap_folder(data)
+    split = args.split or ("test" if capture_kind(data)
                            else default_split(data, "test")
                            if data.exists() and is_transforms_source(data) else ALL)
     out = args.out or args.model.parent / f"eval_{split}"
@@ -223,7 +222,7 @@ def _run_eval(args) -> int:
         background = args.background or tuple(metadata.get("background", (0.0, 0.0, 0.0)))
         kind = SceneModel.from_dict(metadata.get("scene_model"), str(args.model)).kind
         # a capture's frame and scale come from its scene model's normalisation, not --scale
-        folder = is_llff_folder(data) or is_colmap_folder(data)
+        folder = capture_kind(data) is not None
         capture = folder or kind != "object"
         downscale = args.downscale
         if folder and downscale is None and args.size is None:

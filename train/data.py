@@ -85,8 +85,7 @@ def load_scene(
     split: which views of a nerf_synthetic folder or transforms.json ("train", "val", "test",
         "all", "train+val", ...; None: "train" where the data has one, else all of them;
         `load_transforms`; LLFF and COLMAP folders: "train", "test" (every 8th view) or
-        "all"). The
-        other sources have one set of views: None or "all".
+        "all"). The other sources have one set of views: None or "all".
     downscale: an LLFF or COLMAP folder's images_N (`train.llff`, `train.colmap`); refused
         for the other sources, which take `size`.
     scene_model: "object", "forward" or "unbounded" for an LLFF or COLMAP folder or a real
@@ -101,19 +100,8 @@ def load_scene(
         raise UserError(f"--scale must be a positive finite number, got {scale!r}")
 
     path = Path(path_or_name)
-    # poses_bounds.npy first: LLFF's own script leaves its COLMAP model beside it
-    capture = ("LLFF", load_llff) if is_llff_folder(path) else \
-        ("COLMAP", load_colmap) if is_colmap_folder(path) else None
-    if capture is not None:
-        kind, loader = capture
-        if size is not None:
-            raise UserError(f"--size: {path} is an {kind} folder; pick its images_N with "
-                            f"--downscale N")
-        if scale is not None:
-            raise UserError(f"--scale: {path} is an {kind} folder, whose scale its scene "
-                            f"model sets (train/llff.py, train/colmap.py)")
-        return loader(path, split=split, downscale=downscale, background=background_rgb,
-                      scene_model=scene_model)
+    if capture_kind(path) is not None:
+        return _load_capture(path, size, scale, split, downscale, background_rgb, scene_model)
     if scene_model not in (None, OBJECT) and not (path.exists() and is_transforms_source(path)):
         raise UserError(f"--scene {scene_model}: {path} is not a capture (an LLFF, COLMAP "
                         f"folder or a transforms.json); its scene model is {OBJECT}")
@@ -144,6 +132,29 @@ def load_scene(
         return _rescaled(load_npz(path, size=size, background=background_rgb), scale)
     raise UserError(f"{path}: not a scene (expected an LLFF or COLMAP folder, a nerf_synthetic "
                     f"folder, a transforms.json, a .npz file or '{PROCEDURAL_NAME}')")
+
+
+def capture_kind(path: str | os.PathLike) -> str | None:
+    """"LLFF" or "COLMAP" for a folder of a real capture (whose views' size is --downscale's
+    and whose test split is every 8th view), else None. poses_bounds.npy first: LLFF's own
+    script leaves its COLMAP model beside it."""
+    return "LLFF" if is_llff_folder(path) else "COLMAP" if is_colmap_folder(path) else None
+
+
+def _load_capture(path: Path, size, scale, split, downscale, background_rgb,
+                  scene_model) -> Scene:
+    """`load_scene` of an LLFF or COLMAP folder: its views' size is --downscale's and its
+    scale its scene model's, so --size and --scale are refused by name."""
+    kind = capture_kind(path)
+    if size is not None:
+        raise UserError(f"--size: {path} is an {kind} folder; pick its images_N with "
+                        f"--downscale N")
+    if scale is not None:
+        raise UserError(f"--scale: {path} is an {kind} folder, whose scale its scene "
+                        f"model sets (train/llff.py, train/colmap.py)")
+    loader = load_llff if kind == "LLFF" else load_colmap
+    return loader(path, split=split, downscale=downscale, background=background_rgb,
+                  scene_model=scene_model)
 
 
 def load_npz(

@@ -29,15 +29,13 @@ from export.format.conventions import psnr_from_mse
 from export.format.errors import UserError, available_memory
 from export.format.scene_model import SceneModel
 from train.checkpoint import build_model, load_checkpoint, save_checkpoint
-from train.colmap import is_colmap_folder
 from train import distributed
-from train.data import split_views
+from train.data import capture_kind, split_views
 from train.distributed import SINGLE, World
 from train.atlas import atlas_shape
 from train.fast import FastConfig, FastField, box_resolutions
 from train.hull import carve_occupancy, fit_box_to_hull
 from train.io import write_json
-from train.llff import is_llff_folder
 from train.models import NerfMLP
 from train.optim import anneal_learning_rate, make_optimizer, regrouped
 from train.perf import tune_allocator
@@ -569,8 +567,8 @@ def check_grid_memory(scene: Scene, preset: ScenePreset, holdout=None,
     hint = ""
     if fits is not None:
         f, w, h = fits
-        option = (f"--downscale {(downscale or 1) * f}" if is_llff_folder(scene.name)
-                  or is_colmap_folder(scene.name) else f"--size {w}")
+        option = (f"--downscale {(downscale or 1) * f}" if capture_kind(scene.name)
+                  else f"--size {w}")
         hint = f"; {w}×{h} views ({option}) need {needed(h, w) / 2**30:.2g} GiB"
     copies = f" ({ranks} processes)" if ranks > 1 else ""
     raise UserError(f"{scene.name}: the fast field's grids for its {scene.W}×{scene.H} views "

@@ -22,9 +22,7 @@ from export.format.errors import UserError, check_memory, ensure_dir
 from export.format.scene_model import SceneModel
 from train import distributed
 from train.checkpoint import MODEL_KINDS, load_checkpoint
-from train.colmap import is_colmap_folder
-from train.data import load_scene
-from train.llff import is_llff_folder
+from train.data import capture_kind, load_scene
 from train.masks import apply_masks
 from train.perf import PRECISIONS, precision_note, resolve_device
 from train.presets import (PRESETS, SCENE_MODEL_CHANGES, ScenePreset, for_scene_model,
@@ -357,7 +355,7 @@ def _resumed_preset(args, checkpoint: Path, scene):
     if (scene.H, scene.W) != (rc.get("height"), rc.get("width")):
         raise UserError(f"--resume: {checkpoint} was trained at {rc.get('width')}×"
                         f"{rc.get('height')} pixels, {scene.name} loads at {scene.W}×{scene.H}; "
-                        f"give the {'--downscale' if capture_folder(scene.name) else '--size'} "
+                        f"give the {'--downscale' if capture_kind(scene.name) else '--size'} "
                         f"of that run")
     holdout = [int(i) for i in rc.get("holdout", [])]
     if args.holdout is not None and sorted(args.holdout) != holdout:
@@ -386,11 +384,6 @@ def _resumed_preset(args, checkpoint: Path, scene):
         print(f"note: --time-budget {args.time_budget:g} s counts those {seconds:.0f} s: "
               f"{args.time_budget - seconds:.0f} s left")
     return preset.replace(**changes), holdout
-
-
-def capture_folder(path) -> bool:
-    """Whether `path` is an LLFF or COLMAP folder (whose views' size is --downscale's)."""
-    return is_llff_folder(path) or is_colmap_folder(path)
 
 
 def _resume_command(args) -> str:
