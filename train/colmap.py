@@ -26,10 +26,11 @@ Conventions, converted once here:
                 the same depths; 1 and 99 here keep a few stray points from setting them); a
                 view that observes none takes the min near / max far of the others.
 
-The rule (`is_forward_facing`): a capture is forward-facing when every camera's viewing
-direction lies within FORWARD_MAX_ANGLE of their mean direction; it becomes the `forward`
-scene model (`train.llff.forward_scene`: normalised frame, NDC of the first view's camera,
-whatever the split, so that every split shares one model). Otherwise it is a 360° capture:
+The rule (`train.llff.is_forward_facing`, LLFF folders' too): a capture is forward-facing when
+every camera's viewing direction lies within FORWARD_MAX_ANGLE of their mean direction; it
+becomes the `forward` scene model (`train.llff.forward_scene`: normalised frame, NDC of the
+first view's camera, whatever the split, so that every split shares one model). Otherwise it
+is a 360° capture:
 of a place (views without a uniform background) the `unbounded` scene model
 (`train.llff.unbounded_scene`: normalised frame, contracted samples), of an object over a
 uniform background (or asked, `--scene object`) no warp, poses in the model's own frame, near =
@@ -45,7 +46,6 @@ Every malformed file raises `UserError` with one line naming the file and the pr
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from pathlib import Path, PurePosixPath
 
@@ -59,16 +59,12 @@ from export.format.posefile import composite
 from train.colmap_files import (CAMERA_MODELS, MODEL_IDS, ColmapCamera, ColmapImage, ColmapModel,
                                 model_folder, read_model)
 from train.images import IMAGE_SUFFIXES, read_image, shows_background
-from train.llff import (box_resize, choose_scene_model, forward_scene, llff_split, object_scene,
-                        unbounded_scene)
+from train.llff import (box_resize, choose_scene_model, forward_scene, is_forward_facing,
+                        llff_split, object_scene, unbounded_scene)
 from train.scene import Scene
 
 NEAR_PERCENTILE = 1.0
 FAR_PERCENTILE = 99.0
-FORWARD_MAX_ANGLE = 45.0
-"""Degrees: the largest angle between a camera's viewing direction and the mean one in a
-forward-facing capture (LLFF's captures stay within about 20°; a 360° capture's mean
-direction is short and points nowhere in particular)."""
 UNDISTORT_HINT = ("undistort first: nerf-train undistort COLMAP_DIR --out NEW_DIR "
                   "(or colmap image_undistorter)")
 
@@ -211,18 +207,6 @@ def depth_bounds(poses, observed: list[np.ndarray], source="the COLMAP model") -
                         f"bounds come from the sparse points)")
     bounds[~seen] = bounds[seen, 0].min(), bounds[seen, 1].max()
     return bounds
-
-
-def is_forward_facing(poses) -> bool:
-    """Whether every camera's viewing direction (its +z axis) lies within FORWARD_MAX_ANGLE
-    degrees of the mean viewing direction. poses: [N, 4, 4] camera-to-world, OpenCV axes."""
-    axes = np.asarray(poses, np.float64)[:, :3, 2]
-    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
-    mean = axes.mean(axis=0)
-    length = np.linalg.norm(mean)
-    if length < 1e-6:
-        return False
-    return bool((axes @ (mean / length) > math.cos(math.radians(FORWARD_MAX_ANGLE))).all())
 
 
 def _intrinsics(model: ColmapModel, view: ColmapImage, file: Path, file_hw: tuple[int, int],

@@ -42,9 +42,9 @@ from export.format.posefile import (check_images, check_poses, composite, read_n
                                     write_posed_npz)
 from export.format.scene_model import FORWARD, OBJECT, UNBOUNDED
 from train.images import read_image, shows_background
-from train.colmap import is_colmap_folder, is_forward_facing, load_colmap
-from train.llff import (choose_scene_model, forward_scene, is_llff_folder, load_llff,
-                        unbounded_scene)
+from train.colmap import is_colmap_folder, load_colmap
+from train.llff import (choose_scene_model, forward_scene, is_forward_facing, is_llff_folder,
+                        load_llff, unbounded_scene)
 from train.procedural import PROCEDURAL_NAME, make_procedural_scene
 from train.scene import DEFAULT_HOLDOUT_COUNT, Scene
 from train.transforms import ALL, derive_bounds, is_transforms_source, read_split
@@ -225,7 +225,7 @@ def load_transforms(
     transforms.json: scale default 1; near, far and the scene box from the cameras or the
     file's instant-ngp box (`transforms.derive_bounds`, whose docstring has the rule), × scale.
     A real capture (RGB images that do not show a uniform background, `shows_background`)
-    whose cameras face one way (`colmap.is_forward_facing`) is a forward scene
+    whose cameras face one way (`llff.is_forward_facing`) is a forward scene
     (`llff.forward_scene`), one whose cameras look around an unbounded one
     (`llff.unbounded_scene`); scene_model "object" keeps the box. The frame comes from all
     the file's cameras whatever the split, every view's depth bounds derive_bounds' near

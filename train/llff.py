@@ -1,4 +1,4 @@
-"""LLFF folders (`poses_bounds.npy` + `images/`, `images_N/`) -> a forward-facing `Scene`.
+"""LLFF folders (`poses_bounds.npy` + `images/`, `images_N/`) -> a forward-facing or 360° `Scene`.
 
 Torch-free (numpy, Pillow). The format (LLFF's README, "Using your own poses without running
 COLMAP"; nerf-pytorch's `load_llff.py`): `poses_bounds.npy` is [N, 17] float, one row per
@@ -16,9 +16,12 @@ full-size `images/` are resized here (Pillow's box filter), K scaled with them (
 at the image's centre, square pixels). OpenCV camera axes [right, down, forward] are columns
 [1, 0, −2] of LLFF's.
 
-The scene model is `forward` (export/format/scene_model.py): the cameras are normalised
+The scene model (export/format/scene_model.py) is `forward` for LLFF's own captures, whose
+cameras face one way (`is_forward_facing`): the cameras are normalised
 (`forward_normalisation`, recorded in data_from_world), the rays warped to NDC of the first
-training view's camera, samples t ∈ [0, 1] linear in disparity.
+view's camera, samples t ∈ [0, 1] linear in disparity. mip-NeRF 360's captures ship in the
+same files with cameras all around a place: those are `unbounded` (`unbounded_scene`), or
+`object` over a uniform background (`choose_scene_model`, as for COLMAP folders).
 
 Split (the field's protocol, `llff_split`): every 8th view (0, 8, 16, …) is `test`, the
 rest `train`; `all` is every view.
@@ -26,6 +29,7 @@ rest `train`; `all` is every view.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from pathlib import Path
@@ -38,7 +42,7 @@ from export.format.errors import UserError
 from export.format.scene_model import (FORWARD, OBJECT, UNBOUNDED, SceneModel,
                                        forward_normalisation, forward_scene_model,
                                        unbounded_normalisation)
-from train.images import IMAGE_SUFFIXES, read_image
+from train.images import IMAGE_SUFFIXES, read_image, shows_background
 from train.scene import Scene
 
 POSES_FILE = "poses_bounds.npy"
@@ -99,7 +103,8 @@ def load_llff(path: str | os.PathLike, split: str | None = None, downscale: int 
               background=(0.0, 0.0, 0.0), scene_model: str | None = None) -> Scene:
     """The views of `split` (None: train) of an LLFF folder at `downscale` (images_N/, or
     images/ resized N times; None: images/). Module docstring: the format and the frame.
-    scene_model: "forward" (None: the default) or "object" (`object_scene`: no warp)."""
+    scene_model: "forward", "unbounded", "object" (`object_scene`: no warp) or None (chosen
+    from the cameras and the images, `choose_scene_model`)."""
     path = Path(path)
     split = split or "train"
     poses_file = path / POSES_FILE
@@ -127,10 +132,30 @@ def load_llff(path: str | os.PathLike, split: str | None = None, downscale: int 
                         f"of {poses_file}'s {full_W:g}x{full_H:g}")
     f = focal * W / full_W
     K = from_file_intrinsics([[f, 0.0, 0.5 * W], [0.0, f, 0.5 * H], [0.0, 0.0, 1.0]])
-    make = {FORWARD: forward_scene, UNBOUNDED: unbounded_scene}.get(
-        choose_scene_model(scene_model, True, path), object_scene)  # LLFF: forward-facing
-    return make(np.stack(images), poses, K, bounds, chosen, [files[i].stem for i in chosen],
-                str(path), background)
+    images = np.stack(images)
+    kind = choose_scene_model(scene_model, is_forward_facing(poses), path,
+                              real=not shows_background(images, background))
+    make = {FORWARD: forward_scene, UNBOUNDED: unbounded_scene}.get(kind, object_scene)
+    return make(images, poses, K, bounds, chosen, [files[i].stem for i in chosen], str(path),
+                background)
+
+
+FORWARD_MAX_ANGLE = 45.0
+"""Degrees: the largest angle between a camera's viewing direction and the mean one in a
+forward-facing capture (LLFF's captures stay within about 20°; a 360° capture's mean
+direction is short and points nowhere in particular)."""
+
+
+def is_forward_facing(poses) -> bool:
+    """Whether every camera's viewing direction (its +z axis) lies within FORWARD_MAX_ANGLE
+    degrees of the mean viewing direction. poses: [N, 4, 4] camera-to-world, OpenCV axes."""
+    axes = np.asarray(poses, np.float64)[:, :3, 2]
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    mean = axes.mean(axis=0)
+    length = np.linalg.norm(mean)
+    if length < 1e-6:
+        return False
+    return bool((axes @ (mean / length) > math.cos(math.radians(FORWARD_MAX_ANGLE))).all())
 
 
 OBJECT_NEAR_MARGIN = 0.9
@@ -199,6 +224,7 @@ def forward_scene(images: np.ndarray, poses: np.ndarray, K: np.ndarray, bounds: 
     world_from_data, scale = forward_normalisation(poses, bounds[:, 0])
     data_from_world = np.linalg.inv(world_from_data)
     world_poses = pose_from_data_frame(poses, data_from_world)
+    _check_rays_go_forward(world_poses, K, H, W, name)
     near, far = scale * bounds[:, 0].min(), scale * bounds[:, 1].max()
     # LLFF's focus depth (its spiral path looks there): the mean of the bounds in disparity
     focus = 1.0 / ((1.0 - 0.75) / near + 0.75 / far)
@@ -210,6 +236,20 @@ def forward_scene(images: np.ndarray, poses: np.ndarray, K: np.ndarray, bounds: 
                  data_from_world=data_from_world, scene_model=forward_scene_model(K, H, W),
                  depth_bounds=(scale * np.asarray(bounds)[chosen]).astype(np.float32),
                  progress_views=1)
+
+
+def _check_rays_go_forward(world_poses: np.ndarray, K: np.ndarray, H: int, W: int, source):
+    """UserError naming the first view with a ray that does not go forward (+z) in the
+    normalised frame: NDC divides by a ray's z (`export/format/scene_model.py`), so such a
+    view (a capture all around, asked for `--scene forward`) cannot be warped."""
+    corners = np.array([[u, v, 1.0] for u in (-0.5, W - 0.5) for v in (-0.5, H - 0.5)])
+    for index, pose in enumerate(world_poses):
+        rays = corners @ np.linalg.inv(K).T @ np.asarray(pose)[:3, :3].T
+        if (rays[:, 2] <= 0).any():
+            angle = math.degrees(math.acos(np.clip(pose[2, 2], -1.0, 1.0)))
+            raise UserError(f"{source}: view {index} looks {angle:.0f}° away from the cameras' "
+                            f"mean direction, and the forward scene model (NDC) holds only "
+                            f"rays that go forward: --scene unbounded for a capture all around")
 
 
 def _image_files(path: Path, downscale: int | None) -> tuple[list[Path], bool]:

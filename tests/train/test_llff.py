@@ -11,7 +11,7 @@ from PIL import Image
 
 from export.format.conventions import pose_to_data_frame
 from export.format.errors import UserError
-from export.format.scene_model import FORWARD, NEAR_PLANE, NEAR_PLANE_MARGIN
+from export.format.scene_model import FORWARD, NEAR_PLANE, NEAR_PLANE_MARGIN, UNBOUNDED
 from train.data import load_scene
 from train.llff import downscale_for_width, llff_split, load_llff
 
@@ -314,3 +314,41 @@ def test_the_downscale_of_a_folder_whose_first_image_is_broken_is_left_to_the_lo
     with pytest.raises(UserError, match="IMG_000"):
         load_scene(root, downscale=2, split="test")  # view 0 is a test view
 
+
+
+def ring_rows(n_views: int) -> np.ndarray:
+    """rows [n, 17] of a poses_bounds.npy whose cameras stand on a circle around the origin
+    and look at it (a 360° capture, as mip-NeRF 360's scenes ship in LLFF's format)."""
+    rows = []
+    for i in range(n_views):
+        angle = 2 * np.pi * i / n_views
+        centre = 4.0 * np.array([np.cos(angle), np.sin(angle), 0.0])
+        forward = -centre / np.linalg.norm(centre)
+        down = np.array([0.0, 0.0, -1.0])
+        right = np.cross(down, forward)
+        R_llff = np.stack((down, right, -forward), axis=1)
+        matrix = np.concatenate([R_llff, centre[:, None], [[FULL_H], [FULL_W], [FOCAL]]], 1)
+        rows.append(np.concatenate([matrix.reshape(-1), [1.0, 8.0]]))
+    return np.array(rows)
+
+
+def test_a_capture_all_around_in_llff_files_is_unbounded(tmp_path):
+    """mip-NeRF 360's captures ship as poses_bounds.npy + images_N/ too: cameras that look all
+    around a place are its unbounded scene model, not the forward warp (whose NDC cannot hold
+    the views that look back); --scene still overrides."""
+    root, _ = write_llff(tmp_path / "ring", n_views=12, rows=ring_rows(12))
+    scene = load_scene(root, downscale=2)
+    assert scene.scene_model.kind == UNBOUNDED
+    assert load_scene(root, downscale=2, scene_model="object").scene_model is None
+    # the forward fixture stays forward
+    assert load_scene(write_llff(tmp_path / "arc")[0], downscale=2).scene_model.kind == FORWARD
+
+
+def test_the_forward_warp_refuses_cameras_that_look_back(tmp_path):
+    """--scene forward on a capture all around: NDC holds only rays that go forward along the
+    mean viewing direction, so a camera looking back is refused by name (it was a grid
+    "8e11 GiB" too large to train), with the scene model that fits."""
+    root, _ = write_llff(tmp_path / "ring", n_views=12, rows=ring_rows(12))
+    with pytest.raises(UserError, match=r"view \d+ looks \d+° away.*--scene unbounded") as error:
+        load_scene(root, downscale=2, scene_model="forward")
+    assert "\n" not in str(error.value)
