@@ -114,13 +114,15 @@ def _report(summary: dict, result, prepared, out: Path, seconds: float) -> None:
     print(next_hint(out, max(max(size) for size in prepared.sizes)))
 
 
-def next_hint(out: Path, side: int) -> str:
+def next_hint(out: Path, side: int, width: int | None = None) -> str:
     """The `next:` line: `nerf-train scene` on the dataset `out`, with the --downscale that
     brings its views' longer side `side` (px) nearest TRAINING_SIDE, and the CPU recipe for a
     quarter of an hour (the default preset, the handout's, renders a whole image a step: days
-    on a CPU)."""
+    on a CPU). width: the views' width when `out` is a transforms.json dataset, which takes
+    --size (the width to load at) instead of --downscale."""
     factor = 2 ** round(math.log2(side / TRAINING_SIDE)) if side > 1.5 * TRAINING_SIDE else 1
-    downscale = f" --downscale {factor}" if factor > 1 else ""  # ~500 px views train in minutes
+    downscale = "" if factor == 1 else (f" --downscale {factor}" if width is None
+                                         else f" --size {width // factor}")
     return (f"next: nerf-train scene {out}{downscale} --preset fast --time-budget 900 "
             f"--out runs/{out.name}")
 

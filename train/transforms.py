@@ -18,7 +18,8 @@ docs/nerf_dataset_tips.md and src/nerf_loader.cu):
     cx, cy            principal point in image-plane coordinates (cx = W/2 is the centre, the
                       default); `conventions.from_file_intrinsics` moves it to pixel centres
     w, h              the image size the intrinsics are for: the image must have that size
-    k1 … k4, p1, p2   distortion: refused unless 0 (these loaders do not undistort)
+    k1 … k4, p1, p2   distortion: refused unless 0 (the loader models pinholes;
+                      `nerf-train undistort` makes a pinhole copy, `read_lenses`)
     camera_model      PINHOLE, SIMPLE_PINHOLE or OPENCV (with zero distortion); others refused
     file_path         relative to the json's folder (or absolute); with or without an
                       extension (without: .png, .jpg, .jpeg are tried in that order)
@@ -59,6 +60,9 @@ SINGLE_FILE = "transforms.json"
 ALL = "all"
 """The split of every frame of a single transforms.json."""
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "OPENCV")
+LENS_MODELS = PINHOLE_MODELS + ("OPENCV_FISHEYE",)
+"""The camera models `nerf-train undistort` takes (nerfstudio's OPENCV: k1, k2, p1, p2 and a
+k3; OPENCV_FISHEYE: k1 … k4)."""
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y")
 NGP_SCALE, NGP_OFFSET, NGP_AABB_SCALE = 0.33, 0.5, 1.0
@@ -194,6 +198,19 @@ def read_split(path: str | os.PathLike, split: str | None = None,
                            box=box)
 
 
+def read_lenses(path: str | os.PathLike) -> tuple[Path, dict, list[FrameSpec]]:
+    """(the transforms.json, its contents, every frame) of a nerfstudio / instant-ngp file,
+    each FrameSpec.camera holding its camera_model and distortion keys too, for
+    `nerf-train undistort`; a nerf_synthetic folder (pinhole renders) is refused."""
+    path = Path(path)
+    kind, files = _layout(path)
+    if kind != "transforms":
+        raise UserError(f"{path}: a nerf_synthetic scene (transforms_<split>.json): its renders "
+                        f"have no lens distortion to undistort")
+    meta = _read_json(files[ALL])
+    return files[ALL], meta, _frames(files[ALL], meta, lens=True)
+
+
 def _layout(path: Path) -> tuple[str, dict[str, Path]]:
     """("nerf_synthetic", {split: json}) or ("transforms", {"all": json})."""
     if path.is_dir():
@@ -248,9 +265,10 @@ def _split_subset(source: Path, meta: dict, split: str, frames: list[FrameSpec])
 # frames
 
 
-def _frames(source: Path, meta: dict) -> list[FrameSpec]:
-    """Every frame of one json, validated (pose, intrinsic keys, image file present)."""
-    top = _camera_keys(source, meta, "")
+def _frames(source: Path, meta: dict, lens: bool = False) -> list[FrameSpec]:
+    """Every frame of one json, validated (pose, intrinsic keys, image file present); lens:
+    the distortion too (`read_lenses`)."""
+    top = _camera_keys(source, meta, "", lens)
     frames = []
     for index, frame in enumerate(meta["frames"]):
         where = f"frame {index}"
@@ -270,7 +288,7 @@ def _frames(source: Path, meta: dict) -> list[FrameSpec]:
             raise UserError(f"{source}: {where} transform_matrix must be 4x4, got shape "
                             f"{list(matrix.shape)}")
         pose = check_poses(f"{source}: {where}", matrix[None])[0] @ GL_TO_CV
-        camera = {**top, **_camera_keys(source, frame, f"{where} ")}
+        camera = {**top, **_camera_keys(source, frame, f"{where} ", lens)}
         name = _view_name(frame["file_path"])
         frames.append(FrameSpec(source=source, index=index, name=name,
                                 image_path=_image_path(source.parent, frame["file_path"], source,
@@ -279,20 +297,29 @@ def _frames(source: Path, meta: dict) -> list[FrameSpec]:
     return frames
 
 
-def _camera_keys(source: Path, entry: dict, where: str) -> dict:
-    """The validated intrinsic keys of a top level or a frame (`where`: "" or "frame i ")."""
+def _camera_keys(source: Path, entry: dict, where: str, lens: bool = False) -> dict:
+    """The validated intrinsic keys of a top level or a frame (`where`: "" or "frame i ");
+    lens: its camera_model and distortion keys too, of any LENS_MODELS (`read_lenses`)."""
     model = entry.get("camera_model")
-    if model is not None and model not in PINHOLE_MODELS:
+    models = LENS_MODELS if lens else PINHOLE_MODELS
+    if model is not None and model not in models:
         raise UserError(f"{source}: {where}camera_model {model!r} is not supported (only "
-                        f"{', '.join(PINHOLE_MODELS)}: pinhole cameras without distortion)")
+                        f"{', '.join(models)}"
+                        + ("" if lens else ": pinhole cameras without distortion") + ")")
     if entry.get("is_fisheye"):
         raise UserError(f"{source}: {where}is_fisheye is true: only pinhole cameras are "
                         f"supported")
+    camera = {} if model is None or not lens else {"camera_model": model}
     for key in DISTORTION_KEYS:
-        if key in entry and _number(source, entry[key], key, where) != 0.0:
+        if key not in entry:
+            continue
+        value = _number(source, entry[key], key, where)
+        if lens:
+            camera[key] = value
+        elif value != 0.0:
             raise UserError(f"{source}: {where}distortion {key} = {entry[key]!r} is not 0: "
-                            f"undistort the images first (e.g. COLMAP's image_undistorter)")
-    camera = {}
+                            f"undistort the images first: nerf-train undistort {source} "
+                            f"--out NEW_DIR")
     for key in INTRINSIC_KEYS:
         if key not in entry:
             continue
