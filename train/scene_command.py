@@ -19,7 +19,7 @@ import numpy as np
 from export.format.cli import (int_list, non_negative_float, non_negative_int, positive_float,
                                positive_int)
 from export.format.errors import UserError, check_memory, ensure_dir
-from export.format.scene_model import SceneModel
+from export.format.scene_model import FORWARD, UNBOUNDED, SceneModel
 from train import distributed
 from train.checkpoint import MODEL_KINDS, load_checkpoint
 from train.data import capture_kind, load_scene
@@ -222,7 +222,7 @@ def run_scene(args) -> int:
     ranks = f" × {world.size} ranks" if world.distributed else ""
     if main:
         print(f"{scene.name}: {scene.n_views} views at {scene.W}×{scene.H}, scene model "
-              f"{_scene_model_kind(scene)}, preset "
+              f"{_scene_model_kind(scene)}{_why_scene_model(args, scene)}, preset "
               f"{preset.name}, {preset.iterations} iterations, {preset.n_samples} samples"
               f"{_rendered_at(preset)}, "
               f"{precision_note(preset.precision, device)} on {device}{ranks}")
@@ -250,6 +250,18 @@ def run_scene(args) -> int:
 
 def _scene_model_kind(scene) -> str:
     return (scene.scene_model or SceneModel()).kind
+
+
+CHOSEN_BECAUSE = {FORWARD: "the cameras face one way", UNBOUNDED: "the cameras look around a place"}
+"""Why the loaders chose a warped scene model (`train.llff.choose_scene_model`'s rule)."""
+
+
+def _why_scene_model(args, scene) -> str:
+    """" (why; --scene to choose)" for a warped scene model the loader chose, else ""."""
+    kind = _scene_model_kind(scene)
+    if args.scene_model is not None or kind not in CHOSEN_BECAUSE:
+        return ""
+    return f" ({CHOSEN_BECAUSE[kind]}; --scene to choose)"
 
 
 def _check_run_folder(args) -> Path:

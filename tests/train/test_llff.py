@@ -302,7 +302,9 @@ def test_resuming_at_another_downscale_names_the_option(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["scene", str(root), "--downscale", "2", "--preset", "fast", "--iterations",
                  "1", "--samples", "8", "--out", str(run), "--quiet"]) == 0
-    capsys.readouterr()
+    # the start line says why this scene model (chosen from the cameras, not asked for)
+    assert ("scene model forward (the cameras face one way; --scene to choose)"
+            in capsys.readouterr().out)
     refused(capsys, lambda: main(["scene", str(root), "--downscale", "1", "--out", str(run),
                                   "--resume", "--quiet"]), "30×20", "--downscale")
 
