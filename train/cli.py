@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from export.format.cli import (OneLineArgumentParser, int_list, non_negative_int,
                                positive_float, positive_int)
@@ -224,10 +225,12 @@ def _run_eval(args) -> int:
         # a capture's frame and scale come from its scene model's normalisation, not --scale
         folder = capture_kind(data) is not None
         capture = folder or kind != "object"
-        downscale = args.downscale
-        if folder and downscale is None and args.size is None:
+        downscale, size = args.downscale, args.size
+        if folder and downscale is None and size is None:
             downscale = trained_downscale(data, metadata, args.quiet)
-        scene = load_scene(args.data, size=args.size, background=background, split=split,
+        elif capture and size is None and downscale is None:
+            size = trained_size(data, split, metadata, args.quiet)
+        scene = load_scene(args.data, size=size, background=background, split=split,
                            downscale=downscale, scene_model=kind,  # the model's own
                            scale=args.scale or (None if capture else trained_scale(metadata)))
         result = evaluate_views(render, views_from_scene(scene), progress=not args.quiet)
@@ -259,6 +262,27 @@ def trained_downscale(data: Path, metadata: dict, quiet: bool = False) -> int | 
         print(f"note: --downscale {factor}: {where} holds the {width}-pixel-wide views the "
               f"model was trained on (give --downscale or --size for another size)")
     return None if factor == 1 else factor
+
+
+def trained_size(data: Path, split: str, metadata: dict, quiet: bool = False) -> int | None:
+    """The --size of a real capture's transforms.json at which its views are as wide as the
+    model's training views (metadata "width"), said in a note; None (the files' size) when
+    they are that wide already or the model records no width."""
+    from train.transforms import read_split
+
+    width = metadata.get("width")
+    if not width:
+        return None
+    try:
+        with Image.open(read_split(data, split).frames[0].image_path) as image:
+            if image.size[0] == int(width):
+                return None
+    except (OSError, UnidentifiedImageError):
+        return None  # the loader names the broken file in one line
+    if not quiet:
+        print(f"note: --size {width}: the width the model was trained at (give --size for "
+              f"another)")
+    return int(width)
 
 
 def write_cameras(scene, metadata: dict, path: Path) -> Path | None:

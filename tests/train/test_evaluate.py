@@ -370,3 +370,26 @@ def test_eval_scores_a_capture_at_the_downscale_the_model_trained_at(tmp_path, c
     shutil.rmtree(root / "images_2")  # images/ alone: resized twice
     widths, printed = scored(root)
     assert widths == {FULL_W // 2} and "images/ resized 2 times" in printed
+
+
+def test_eval_scores_a_real_transforms_capture_at_the_width_the_model_trained_at(tmp_path,
+                                                                                 capsys):
+    """A real capture as a transforms.json trained with --size: `nerf-train eval` without
+    --size scores its views at that width (a note says so), as the progress curve did; an
+    explicit --size still wins."""
+    from tests.train.test_llff import FULL_W, write_llff, write_transforms
+    from train.cli import main
+
+    root, poses = write_llff(tmp_path / "capture", n_views=10, factors=(2,))
+    data = write_transforms(root, poses)  # images_2: 30 px wide
+    run = tmp_path / "run"
+    assert main(["scene", str(data), "--size", "16", "--preset", "fast", "--iterations", "1",
+                 "--samples", "8", "--out", str(run), "--quiet"]) == 0
+    capsys.readouterr()
+    for extra, width in (([], 16), (["--size", str(FULL_W // 2)], FULL_W // 2)):
+        out = tmp_path / f"eval{width}"
+        assert main(["eval", str(run / "checkpoint.pt"), str(data), "--out", str(out),
+                     *extra]) == 0
+        printed = capsys.readouterr().out
+        assert {Image.open(p).size[0] for p in (out / "renders").glob("*.png")} == {width}
+        assert ("note: --size 16: the width the model was trained at" in printed) == (not extra)
