@@ -175,9 +175,9 @@ def _add_eval_parser(sub) -> None:
     p.add_argument("--size", type=positive_int,
                    help="render and score at this width (default: the views' own)")
     p.add_argument("--downscale", type=positive_int, metavar="N",
-                   help="LLFF or COLMAP folder: score its images_N/ views (or images/ resized "
-                        "N times; default: the N whose views are as wide as the model's "
-                        "training views, said in a note, else images/)")
+                   help="LLFF or COLMAP folder, transforms.json: score its images_N/ views "
+                        "(or the images resized N times; default for a real capture: the size "
+                        "of the model's training views, said in a note)")
     p.add_argument("--background", choices=("black", "white"),
                    help="composite renders and images over this colour (default: the model's)")
     p.add_argument("--scale", type=positive_float,
@@ -229,7 +229,7 @@ def _run_eval(args) -> int:
         if folder and downscale is None and size is None:
             downscale = trained_downscale(data, metadata, args.quiet)
         elif capture and size is None and downscale is None:
-            size = trained_size(data, split, metadata, args.quiet)
+            size, downscale = trained_size(data, split, metadata, args.quiet)
         scene = load_scene(args.data, size=size, background=background, split=split,
                            downscale=downscale, scene_model=kind,  # the model's own
                            scale=args.scale or (None if capture else trained_scale(metadata)))
@@ -264,25 +264,43 @@ def trained_downscale(data: Path, metadata: dict, quiet: bool = False) -> int | 
     return None if factor == 1 else factor
 
 
-def trained_size(data: Path, split: str, metadata: dict, quiet: bool = False) -> int | None:
-    """The --size of a real capture's transforms.json at which its views are as wide as the
-    model's training views (metadata "width"), said in a note; None (the files' size) when
-    they are that wide already or the model records no width."""
-    from train.transforms import read_split
+def trained_size(data: Path, split: str, metadata: dict, quiet: bool = False
+                 ) -> tuple[int | None, int | None]:
+    """(--size, --downscale) of a real capture's transforms.json at which its views are as
+    wide as the model's training views (metadata "width"), said in a note: the downscaled
+    copies (`transforms.downscaled_path`) of that width if the first frame has some, else that
+    width; (None, None) (the files' size) when they are that wide already or the model
+    records no width."""
+    from train.transforms import downscaled_path, read_split
+
+    def width_of(path: Path) -> int | None:
+        try:
+            with Image.open(path) as image:
+                return image.size[0]
+        except (OSError, UnidentifiedImageError):
+            return None  # the loader names a broken file in one line
 
     width = metadata.get("width")
-    if not width:
-        return None
-    try:
-        with Image.open(read_split(data, split).frames[0].image_path) as image:
-            if image.size[0] == int(width):
-                return None
-    except (OSError, UnidentifiedImageError):
-        return None  # the loader names the broken file in one line
+    first = read_split(data, split).frames[0].image_path
+    if not width or width_of(first) in (None, int(width)):
+        return None, None
+    for factor in DOWNSCALED_COPIES:
+        copy = downscaled_path(first, factor)
+        if copy.is_file() and width_of(copy) == int(width):
+            if not quiet:
+                print(f"note: --downscale {factor}: {copy.parent.name}/ holds the {width}-pixel-"
+                      f"wide views the model was trained on (give --downscale or --size for "
+                      f"another size)")
+            return None, factor
     if not quiet:
         print(f"note: --size {width}: the width the model was trained at (give --size for "
               f"another)")
-    return int(width)
+    return int(width), None
+
+
+DOWNSCALED_COPIES = (2, 4, 8, 16)
+"""The factors of the downscaled copies `trained_size` looks for (ns-process-data writes 2, 4
+and 8)."""
 
 
 def write_cameras(scene, metadata: dict, path: Path) -> Path | None:

@@ -47,7 +47,8 @@ from train.llff import (choose_scene_model, forward_scene, is_forward_facing, is
                         load_llff, unbounded_scene)
 from train.procedural import PROCEDURAL_NAME, make_procedural_scene
 from train.scene import DEFAULT_HOLDOUT_COUNT, Scene
-from train.transforms import ALL, derive_bounds, is_transforms_source, read_split
+from train.transforms import (ALL, derive_bounds, downscaled_path, is_transforms_source,
+                              read_split)
 
 COURSE_NEAR = 0.667
 COURSE_FAR = 2.0
@@ -86,8 +87,9 @@ def load_scene(
         "all", "train+val", ...; None: "train" where the data has one, else all of them;
         `load_transforms`; LLFF and COLMAP folders: "train", "test" (every 8th view) or
         "all"). The other sources have one set of views: None or "all".
-    downscale: an LLFF or COLMAP folder's images_N (`train.llff`, `train.colmap`); refused
-        for the other sources, which take `size`.
+    downscale: an LLFF or COLMAP folder's images_N (`train.llff`, `train.colmap`), or a
+        transforms.json's (nerfstudio's layout, `load_transforms`); refused for the other
+        sources, which take `size`.
     scene_model: "object", "forward" or "unbounded" for an LLFF or COLMAP folder or a real
         capture's transforms.json (None: from the data, `train.llff.choose_scene_model`); the
         other sources are objects (None or "object").
@@ -105,12 +107,14 @@ def load_scene(
     if scene_model not in (None, OBJECT) and not (path.exists() and is_transforms_source(path)):
         raise UserError(f"--scene {scene_model}: {path} is not a capture (an LLFF, COLMAP "
                         f"folder or a transforms.json); its scene model is {OBJECT}")
-    if downscale is not None:
+    transforms = path.exists() and is_transforms_source(path)
+    if downscale is not None and not transforms:
         raise UserError(f"--downscale {downscale}: {path} is not an LLFF or COLMAP folder "
-                        f"(poses_bounds.npy, sparse/0/); use --size for the width of its views")
-    if path.exists() and is_transforms_source(path):
+                        f"(poses_bounds.npy, sparse/0/) nor a transforms.json; use --size for "
+                        f"the width of its views")
+    if transforms:
         return load_transforms(path, split=split, size=size, background=background_rgb,
-                               scale=scale, scene_model=scene_model)
+                               scale=scale, scene_model=scene_model, downscale=downscale)
     if split not in (None, ALL):
         raise UserError(f"--split {split}: {path} has one set of views (splits belong to "
                         f"nerf_synthetic, LLFF and COLMAP folders and transforms.json files)")
@@ -210,9 +214,15 @@ def load_transforms(
     background: tuple[float, float, float] = (0.0, 0.0, 0.0),
     scale: float | None = None,
     scene_model: str | None = None,
+    downscale: int | None = None,
 ) -> Scene:
     """A nerf_synthetic folder or a nerfstudio / instant-ngp transforms.json (`train.transforms`
     reads and checks the files; its docstring says what every key means).
+
+    downscale: N reads each frame's image from the folder beside its own named with "_N"
+    (`transforms.downscaled_path`: images/frame_1.png -> images_N/frame_1.png, the copies
+    ns-process-data writes), its K scaled from the full-size image's; a frame without that
+    copy is loaded as with size = its width // N. Not with size.
 
     split: `transforms.read_split`'s (None: "train" where the data has one, else "all").
     Frames keep the JSON's order (lego_100.npz does: r_0 … r_6, r_8, …). Each image
@@ -234,7 +244,13 @@ def load_transforms(
     data = read_split(path, split)
     synthetic = data.kind == "nerf_synthetic"
     scale = (BLENDER_SCALE if synthetic else 1.0) if scale is None else scale
-    images, alphas, Ks, file_Ks, file_sizes, has_alpha = _load_views(data, size, background)
+    if downscale is not None and size is not None:
+        raise UserError(f"--downscale {downscale} and --size {size}: {path}'s views take one "
+                        f"(images_N by factor, or a width)")
+    if downscale is not None and (isinstance(downscale, bool) or downscale < 1):
+        raise UserError(f"--downscale must be a positive integer, got {downscale!r}")
+    images, alphas, Ks, file_Ks, file_sizes, has_alpha = _load_views(data, size, background,
+                                                                     downscale)
     poses = np.stack([frame.pose for frame in data.frames])
     if synthetic:
         ratio = scale / BLENDER_SCALE
@@ -277,38 +293,68 @@ def load_transforms(
                  data_from_world=_undo_scale(None, scale))
 
 
-def _load_views(data, size: int | None, background):
+def _load_views(data, size: int | None, background, downscale: int | None = None):
     """Every frame of `data` (a `transforms.read_split` result) read, composited over
-    `background` at full resolution and resized to width `size`: (images [N][H, W, 3], alphas
-    [N][H, W], K per view at the loaded size, K and (H, W) per view at the file's size,
-    whether any frame had alpha)."""
+    `background` at full resolution and resized to width `size` (or read from its images_N
+    copy, `load_transforms`' downscale): (images [N][H, W, 3], alphas [N][H, W], K per view at
+    the loaded size, K and (H, W) per view at the file's size, whether any frame had alpha)."""
     images, alphas, Ks, file_Ks, file_sizes, has_alpha, first = [], [], [], [], [], False, None
     for frame in data.frames:
-        pixels = read_image(frame.image_path, frame.where)  # [H, W, 3|4] at full resolution
-        H, W = pixels.shape[:2]
+        copy = downscaled_path(frame.image_path, downscale) if downscale else None
+        copy = copy if copy is not None and copy.is_file() else None
+        pixels = read_image(copy or frame.image_path, frame.where)  # [H, W, 3|4]
+        H, W = full = _full_size(frame) if copy else pixels.shape[:2]
         K = frame.intrinsics(W, H)
         file_Ks.append(K)
         file_sizes.append((H, W))
+        if copy:  # the copy's K from the full-size image's
+            K = _copy_intrinsics(frame, copy, K, full, pixels.shape[:2])
+            H, W = pixels.shape[:2]
         has_alpha |= pixels.shape[-1] == 4
         alpha = pixels[..., 3:] if pixels.shape[-1] == 4 else np.ones((H, W, 1), np.float32)
         # composite at full resolution first: averaging straight-alpha colour would bleed
         view = np.concatenate([composite(pixels, background), alpha], axis=-1)
-        if size is not None and size != W:
+        # the width to resize to: --size's, or the full-size image's / N without its copy
+        width = size if size is not None else W // downscale if downscale and not copy else None
+        if width is not None and width != W:
             if first is None:  # before any view is resized: all of them will be
-                check_size_memory(frame.source, len(data.frames), H, W, size)
-            resized, K = resize_images(view[None], K, size)
+                check_size_memory(frame.source, len(data.frames), H, W, width)
+            resized, K = resize_images(view[None], K, width)
             view = resized[0]
         if first is None:
             first = (frame, view.shape[:2])
         elif view.shape[:2] != first[1]:
             (H0, W0), (H1, W1) = first[1], view.shape[:2]
             raise UserError(f"{frame.where}: {W1}x{H1} pixels, but {first[0].where} has "
-                            f"{W0}x{H0}" + (": their aspect ratios differ" if size else
-                                            ": pass --size to load every view at one width"))
+                            f"{W0}x{H0}" + (": their aspect ratios differ" if size or downscale
+                                            else ": pass --size to load every view at one width"))
         images.append(view[..., :3])
         alphas.append(view[..., 3])
         Ks.append(K)
     return images, alphas, Ks, file_Ks, file_sizes, has_alpha
+
+
+def _full_size(frame) -> tuple[int, int]:
+    """(H, W) of a frame's full-size image: its w, h keys, else the file's header."""
+    if "w" in frame.camera and "h" in frame.camera:
+        return int(frame.camera["h"]), int(frame.camera["w"])
+    try:
+        with Image.open(frame.image_path) as image:
+            return image.size[1], image.size[0]
+    except (OSError, ValueError):
+        raise UserError(f"{frame.where} ({frame.image_path}): not an image Pillow can read "
+                        f"(the full-size image gives its downscaled copy's intrinsics)") from None
+
+
+def _copy_intrinsics(frame, copy: Path, K: np.ndarray, full: tuple[int, int],
+                     small: tuple[int, int]) -> np.ndarray:
+    """K of a frame's downscaled copy (`small` = (H, W)) from its full-size image's K at
+    `full`; UserError naming the copy when its aspect ratio is not the full image's."""
+    (H, W), (h, w) = full, small
+    if abs(W / H - w / h) > 0.01 * W / H:
+        raise UserError(f"{copy}: {w}x{h} pixels does not have the aspect ratio of "
+                        f"{frame.image_path.name}'s {W}x{H} ({frame.where})")
+    return scale_intrinsics(K, full, small)
 
 
 def load_blender(

@@ -137,7 +137,9 @@ def _add_scene_data_arguments(p) -> None:
                    help="scale camera translations (default: 1/3 for nerf_synthetic, else 1)")
     p.add_argument("--downscale", type=positive_int, metavar="N",
                    help="LLFF or COLMAP folder: its images_N/ (or images/ resized N times; "
-                        "default: images/)")
+                        "default: images/); transforms.json: each image's copy in the folder "
+                        "beside its own named _N (nerfstudio's images_N/), or the image "
+                        "resized N times")
     p.add_argument("--scene", choices=("object", "forward", "unbounded"), dest="scene_model",
                    help="scene model of a real capture (LLFF, COLMAP folder or transforms.json): "
                         "forward (NDC: forward-facing captures, the room behind included), "

@@ -211,6 +211,14 @@ def read_lenses(path: str | os.PathLike) -> tuple[Path, dict, list[FrameSpec]]:
     return files[ALL], meta, _frames(files[ALL], meta, lens=True)
 
 
+def downscaled_path(image_path: Path, factor: int) -> Path:
+    """Where nerfstudio keeps an image `factor` times smaller (ns-process-data writes them;
+    its dataparser's downscale_factor reads them): in the folder beside the image's, named
+    with "_<factor>" (images/frame_1.png -> images_2/frame_1.png)."""
+    image_path = Path(image_path)
+    return image_path.parent.parent / f"{image_path.parent.name}_{factor}" / image_path.name
+
+
 def _layout(path: Path) -> tuple[str, dict[str, Path]]:
     """("nerf_synthetic", {split: json}) or ("transforms", {"all": json})."""
     if path.is_dir():

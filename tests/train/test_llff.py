@@ -3,6 +3,7 @@ every-8th-view split, the forward normalisation, and the bad inputs."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -354,3 +355,58 @@ def test_the_forward_warp_refuses_cameras_that_look_back(tmp_path):
     with pytest.raises(UserError, match=r"view \d+ looks \d+° away.*--scene unbounded") as error:
         load_scene(root, downscale=2, scene_model="forward")
     assert "\n" not in str(error.value)
+
+
+def write_nerfstudio(root: Path, n_views: int = 10) -> tuple[Path, np.ndarray]:
+    """ns-process-data's layout of the LLFF fixture: transforms.json naming images/ (full
+    size, w and h given) and images_2/ copies beside them; each copy is 5 levels brighter than
+    its image, so a test sees which was read. Returns (the json, the OpenCV poses)."""
+    import json
+
+    from export.format.conventions import GL_TO_CV
+
+    root, poses = write_llff(root, n_views=n_views, factors=(2,), full=True)
+    for copy in (root / "images_2").iterdir():
+        Image.fromarray(np.asarray(Image.open(copy)) + np.uint8(5)).save(copy)
+    (root / "poses_bounds.npy").unlink()  # a transforms.json capture, not an LLFF folder
+    frames = [{"file_path": f"images/IMG_{i:03d}.png",
+               "transform_matrix": (pose @ GL_TO_CV).tolist()} for i, pose in enumerate(poses)]
+    data = {"fl_x": FOCAL, "fl_y": FOCAL, "w": FULL_W, "h": FULL_H, "frames": frames}
+    (root / "transforms.json").write_text(json.dumps(data))
+    return root / "transforms.json", poses
+
+
+def test_downscale_reads_a_transforms_json_s_images_n_copies(tmp_path, capsys):
+    """--downscale N on a transforms.json reads nerfstudio's images_N/ copy of each image (its
+    K the full image's scaled), resizes the image where the copy is missing, and is refused
+    beside --size; nerf-train eval picks the copies the model trained on."""
+    from tests.conftest import refused
+    from train.cli import main
+
+    path, _ = write_nerfstudio(tmp_path / "ns")
+    scene = load_scene(path, split="all", downscale=2)
+    assert scene.images.shape == (10, FULL_H // 2, FULL_W // 2, 3)
+    np.testing.assert_allclose(scene.images[3, 0, 0], [(20 + 30 + 5) / 255] * 3, atol=1e-6)
+    full = load_scene(path, split="all")
+    K = full.intrinsics.astype(np.float64)
+    np.testing.assert_allclose(scene.intrinsics[:2, :2], K[:2, :2] / 2, rtol=1e-6)
+    np.testing.assert_allclose(scene.intrinsics[:2, 2], (K[:2, 2] + 0.5) / 2 - 0.5, rtol=1e-6)
+    with pytest.raises(UserError, match="--size"):
+        load_scene(path, downscale=2, size=15)
+
+    run = tmp_path / "run"
+    assert main(["scene", str(path), "--downscale", "2", "--preset", "fast", "--iterations",
+                 "1", "--samples", "8", "--out", str(run), "--quiet"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "eval"
+    assert main(["eval", str(run / "checkpoint.pt"), str(path), "--out", str(out)]) == 0
+    assert "note: --downscale 2: images_2/ holds the 30-pixel-wide" in capsys.readouterr().out
+
+    bad = tmp_path / "ns" / "images_2" / "IMG_004.png"
+    Image.fromarray(np.zeros((12, 15, 3), np.uint8)).save(bad)  # 15×12: not 3:2
+    refused(capsys, lambda: main(["scene", str(path), "--downscale", "2", "--out",
+                                  str(tmp_path / "no"), "--quiet"]), str(bad), "aspect ratio")
+    shutil.rmtree(tmp_path / "ns" / "images_2")  # no copies: the images resized twice
+    resized = load_scene(path, split="all", downscale=2)
+    np.testing.assert_allclose(resized.images[3, 0, 0], [(20 + 30) / 255] * 3, atol=1e-6)
+    np.testing.assert_allclose(resized.intrinsics, scene.intrinsics, rtol=1e-6)  # the same K
