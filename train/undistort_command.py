@@ -22,12 +22,10 @@ What is written (in a temporary folder beside DATA_DIR, renamed at the end):
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
-from pathlib import Path
-
-import json
-from pathlib import PurePosixPath
+from pathlib import Path, PurePosixPath
 
 from PIL import Image, UnidentifiedImageError
 
@@ -236,6 +234,10 @@ def _undistort_transforms(source: Path, out: Path) -> int:
             shutil.move(str(scratch / "images" / name), str(tmp / name))
         shutil.rmtree(scratch)
         shutil.rmtree(model_dir)
+        points = meta.get("ply_file_path")  # nerfstudio's sparse points: not the lens's
+        if isinstance(points, str) and (root / points).is_file():
+            (tmp / points).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(root / points, tmp / points)
         (tmp / json_path.name).write_text(json.dumps(written, indent=2) + "\n")
     sizes = sorted({(c.width, c.height) for c in by_name.values()})
     print(f"undistort: {len(names)} images; {', '.join(sorted(models - {'PINHOLE'}))} -> "

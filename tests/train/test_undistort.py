@@ -139,8 +139,10 @@ def distorted_transforms(root, **lens):
         Image.fromarray(blob(u, v) if i == 0 else blob(CX, CY)).save(root / name)
         frames.append({"file_path": name, "transform_matrix": (pose @ GL_FROM_CV).tolist(),
                        "colmap_im_id": i + 1})
+    (root / "sparse_pc.ply").write_text("ply\n")  # nerfstudio's sparse points, copied along
     meta = {"camera_model": "OPENCV", "fl_x": F, "fl_y": F, "cx": CX, "cy": CY, "w": W, "h": H,
             **{**LENS, **lens}, "frames": frames, "applied_transform": np.eye(4)[:3].tolist(),
+            "ply_file_path": "sparse_pc.ply",
             "train_filenames": [f["file_path"] for i, f in enumerate(frames) if i % 8],
             "test_filenames": [f["file_path"] for i, f in enumerate(frames) if not i % 8]}
     path = root / "transforms.json"
@@ -160,12 +162,13 @@ def test_a_distorted_transforms_json_becomes_pinhole_frames_in_its_own_frame(tmp
     printed = capsys.readouterr().out
     assert "10 images; OPENCV -> PINHOLE" in printed, printed
     assert f"next: nerf-train scene {out}" in printed
-    assert sorted(p.name for p in out.iterdir()) == ["images", "transforms.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["images", "sparse_pc.ply",
+                                                      "transforms.json"]
 
     written = json.loads((out / "transforms.json").read_text())
     assert written["camera_model"] == "PINHOLE"
     assert not set(LENS) & set(written), "the distortion keys are gone"
-    for key in ("applied_transform", "train_filenames", "test_filenames"):
+    for key in ("applied_transform", "train_filenames", "test_filenames", "ply_file_path"):
         assert written[key] == meta[key]  # the file's frame, split and extras as they were
     for before, after in zip(meta["frames"], written["frames"]):
         assert after["transform_matrix"] == before["transform_matrix"]
