@@ -68,6 +68,9 @@ class SceneFitResult:
     seconds: float = 0.0  # wall time of training, evaluation included
     iteration: int = 0
     test_renders: list[RenderResult] = field(default_factory=list)
+    final_stride: int = 1
+    """The last evaluation scored every final_stride-th pixel of each row and column
+    (FINAL_EVAL_SHARE); 1: every pixel."""
 
 
 def scene_metrics(test_psnr: float, per_view: list[float], iterations: int, seconds: float,
@@ -145,6 +148,11 @@ ESTIMATE_AGE = 200
 evaluation) before a time budget stops on it: the occupancy grid, and so the cost of a render,
 shrinks as training goes on."""
 
+FINAL_EVAL_SHARE = 0.2
+"""Under a time budget the run's last evaluation takes at most about this share of it: one
+expected to take longer (a large view of a field still in fog: 84 views of 1000×664 in 180 s
+trained one step, its last evaluation took the rest) scores every k-th pixel instead
+(`final_stride`), and the run says so."""
 PROGRESS_PIXELS = 2**14
 """The progress curve's evaluations score at most about this many pixels of each held-out
 view (every k-th row and column, `progress_stride`); the run's last evaluation scores them
@@ -217,8 +225,8 @@ class _Run:
     last_evaluation: tuple[float, float] = (0.0, 0.0)
     """(seconds, fraction of the views' pixels) of the latest evaluation: what the last one, in
     full, is expected to cost (`final_estimate`)."""
-    last_full: bool = False
-    """Whether the latest evaluation scored every pixel."""
+    last_stride: int = 1
+    """The stride of the latest evaluation (1: every pixel)."""
     estimated_at: int = 0
     """The iteration of the latest evaluation (what `final_estimate` knows of the model)."""
 
@@ -226,40 +234,57 @@ class _Run:
         return self.seconds_before + time.perf_counter() - self.started
 
     def evaluate_at(self, iteration: int, target_psnr: float | None, world: World,
-                    full: bool = True) -> tuple[list[RenderResult], bool]:
-        """The loop's evaluation: rank 0 evaluates (every pixel, or with full=False the
-        progress curve's share, PROGRESS_PIXELS), records (curve, checkpoint) and checks for a
+                    stride: int | None = None) -> tuple[list[RenderResult], bool]:
+        """The loop's evaluation: rank 0 evaluates (every stride-th pixel; None: the progress
+        curve's share, PROGRESS_PIXELS), records (curve, checkpoint) and checks for a
         collapse; every rank learns whether target_psnr was reached. (renders, reached)."""
         renders, reached = [], False
         if world.is_main():
-            mean, per_view, renders = self.evaluate(full)
+            mean, per_view, renders = self.evaluate(stride)
             self.estimated_at = iteration
             self.record(iteration, mean, per_view)
             self.check_collapse(iteration, renders)
             reached = target_psnr is not None and mean >= target_psnr
         return renders, bool(distributed.from_main(world, reached)[0])
 
-    def evaluate(self, full: bool = True) -> tuple[float, list[float], list[RenderResult]]:
+    def evaluate(self, stride: int | None = 1) -> tuple[float, list[float], list[RenderResult]]:
+        """The held-out views scored at every stride-th pixel (None: the progress curve's
+        stride, `progress_stride`)."""
         s = self.state
         start = time.perf_counter()
-        stride = 1 if full else progress_stride(self.scene.H, self.scene.W)
+        stride = progress_stride(self.scene.H, self.scene.W) if stride is None else stride
         result = evaluate(s.model, self.scene, self.test_idx, s.near, s.far,
                           s.preset.render_samples, s.preset.chunk, s.device, stride=stride)
         s.model.train()
         seconds = time.perf_counter() - start
         self.evaluation_seconds += seconds
         self.evaluations += 1
-        share = (len(range(stride // 2, self.scene.H, stride))
-                 * len(range(stride // 2, self.scene.W, stride))) / (self.scene.H * self.scene.W)
-        self.last_evaluation, self.last_full = (seconds, share), stride == 1
+        self.last_evaluation, self.last_stride = (seconds, self.pixel_share(stride)), stride
         return result
 
-    def final_estimate(self) -> float:
-        """Seconds the run's last (full) evaluation is expected to take: the latest
-        evaluation's, scaled to every pixel. A time budget stops training this much early, so
+    def pixel_share(self, stride: int) -> float:
+        """The share of the views' pixels an evaluation at `stride` scores."""
+        H, W = self.scene.H, self.scene.W
+        return len(range(stride // 2, H, stride)) * len(range(stride // 2, W, stride)) / (H * W)
+
+    def final_estimate(self, stride: int = 1) -> float:
+        """Seconds the run's last evaluation (at `stride`) is expected to take: the latest
+        evaluation's, scaled to its pixels. A time budget stops training this much early, so
         the run, its last evaluation included, ends within the budget."""
         seconds, share = self.last_evaluation
-        return ESTIMATE_MARGIN * seconds / share if share > 0 else 0.0
+        return ESTIMATE_MARGIN * seconds * self.pixel_share(stride) / share if share > 0 else 0.0
+
+    def final_stride(self, time_budget: float | None) -> int:
+        """The stride of the run's last evaluation: 1 (every pixel) unless, under a time
+        budget, that is expected to take more than FINAL_EVAL_SHARE of it; then the smallest
+        stride whose pixels are expected to fit (a regular subset's PSNR estimates the
+        view's, as the progress curve's do)."""
+        if time_budget is None:
+            return 1
+        allowed, stride = FINAL_EVAL_SHARE * time_budget, 1
+        while self.final_estimate(stride) > allowed and stride < max(self.scene.H, self.scene.W):
+            stride += 1
+        return stride
 
     def may_evaluate(self, elapsed: float) -> bool:
         """Whether a periodic evaluation keeps evaluating within the preset's eval_share of
@@ -350,7 +375,7 @@ def train_scene(
     run = _start(scene, preset, out_dir, holdout, torch.device(device), resume, progress, world)
     state, step = run.state, choose_step(preset)
     if resume is None and main:  # the curve starts at the untrained model, so progress is visible;
-        mean, per_view, _ = run.evaluate(full=False)  # its checkpoint proves the folder is
+        mean, per_view, _ = run.evaluate(stride=None)  # its checkpoint proves the folder is
         run.record(0, mean, per_view)  # writable
     bar = _progress_bar(run, preset, time_budget, progress)
     renders, iteration = [], run.start_iteration
@@ -364,11 +389,13 @@ def train_scene(
             now = run.elapsed()
             # the budget holds the last evaluation too: training stops that much early, by an
             # estimate that a progress evaluation first brings up to date when it is old
-            closing = time_budget is not None and now + run.final_estimate() >= time_budget
+            final = run.final_stride(time_budget)
+            closing = (time_budget is not None
+                       and now + run.final_estimate(final) >= time_budget)
             stale = closing and iteration - run.estimated_at > ESTIMATE_AGE
             elapsed, signum, periodic, final_cost, stale = distributed.from_main(
                 world, now, stop.signum or 0, (periodic and run.may_evaluate(now)) or stale,
-                run.final_estimate(), stale)
+                run.final_estimate(final), stale)
             stop.signum = int(signum) or None
             anneal_learning_rate(state, iteration, elapsed, time_budget)
             out_of_time = (time_budget is not None and elapsed + final_cost >= time_budget
@@ -376,7 +403,8 @@ def train_scene(
             reached = False
             last = iteration == preset.iterations or out_of_time
             if periodic or last:
-                renders, reached = run.evaluate_at(iteration, target_psnr, world, full=last)
+                renders, reached = run.evaluate_at(iteration, target_psnr, world,
+                                                   stride=final if last else None)
             elif time.perf_counter() - run.saved_at >= checkpoint_every:
                 run.save(iteration)
             _show(bar, run, iteration, loss, time_budget)
@@ -389,15 +417,17 @@ def train_scene(
     bar.close()
     seconds = run.elapsed()
     mean, per_view = run.last
+    final = run.final_stride(time_budget) if main else 1
     if main and not renders:  # resumed at the end already: evaluate once for the report
-        mean, per_view, renders = run.evaluate()
-    elif main and not run.last_full:  # --target-psnr reached at a progress evaluation
-        mean, per_view, renders = run.evaluate()
+        mean, per_view, renders = run.evaluate(final)
+    elif main and run.last_stride != final:  # --target-psnr reached at a progress evaluation
+        mean, per_view, renders = run.evaluate(final)
         run.record(iteration, mean, per_view)
     state.model.eval()
     return SceneFitResult(model=state.model.cpu(), test_psnr=mean, per_view=per_view,
                           curve=run.curve, time_curve=run.time_curve, seconds=seconds,
-                          iteration=iteration, test_renders=[_cpu(r) for r in renders])
+                          iteration=iteration, test_renders=[_cpu(r) for r in renders],
+                          final_stride=run.last_stride)
 
 
 def _progress_bar(run: _Run, preset: ScenePreset, time_budget: float | None, progress: bool):

@@ -196,8 +196,8 @@ def run_scene(args) -> int:
     if args.nproc > 1 and not distributed.launched():
         return distributed.launch_local(args.nproc, args.argv)
     # the command's modules load when it runs (module docstring: ~1 s of matplotlib)
-    from train.fit_scene import (check_grid_memory, check_split, train_scene,
-                                 write_scene_outputs)
+    from train.fit_scene import (FINAL_EVAL_SHARE, check_grid_memory, check_split,
+                                 train_scene, write_scene_outputs)
     from train.stopping import TrainingInterrupted
 
     checkpoint = _check_run_folder(args)
@@ -247,6 +247,11 @@ def run_scene(args) -> int:
     views = ", ".join(f"{p:.2f}" for p in result.per_view)
     print(f"held-out PSNR {result.test_psnr:.2f} dB (views: {views}) after {result.iteration} "
           f"iterations, {result.seconds:.0f} s -> {out}")
+    if result.final_stride > 1:
+        k = result.final_stride
+        print(f"note: that PSNR (and test_view.png) is of one pixel in each {k}×{k} block: "
+              f"every pixel was expected to take over {FINAL_EVAL_SHARE:.0%} of --time-budget; "
+              f"nerf-train eval scores them all")
     return 0
 
 

@@ -153,6 +153,27 @@ def test_a_time_budget_holds_the_last_evaluation(scene32, monkeypatch):
     assert 0.8 * 100.0 <= result.seconds <= 1.05 * 100.0, result.time_curve
 
 
+def test_a_last_evaluation_too_dear_for_the_budget_scores_a_subset(scene32, monkeypatch):
+    """Fake clock: a step takes 1 s, a full evaluation 90 s of a 100 s budget (a large view
+    of a field still all fog). The run trained one step and spent the rest on its last
+    evaluation; now that evaluation scores every k-th pixel (FINAL_EVAL_SHARE of the budget at
+    most), the run trains for most of the budget and still ends within 5 % of it."""
+    from train import fit_scene
+
+    fake_clock(monkeypatch, step=1.0, evaluation=90.0)
+    monkeypatch.setattr(fit_scene, "PROGRESS_PIXELS", 64)  # progress: every 4th pixel, as
+    preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8,  # a large view's
+                          rays_per_batch=64)
+    result = train_scene(scene32, preset, time_budget=100.0, progress=False)
+    assert result.seconds <= 1.05 * 100.0, result.time_curve
+    assert result.iteration >= 100.0 * (1 - 2 * fit_scene.FINAL_EVAL_SHARE), result.iteration
+    assert result.final_stride == 3  # 90 s / 3² = 10 s: within a fifth of the budget
+    assert result.test_renders[0].rgb.shape[:2] == (len(range(1, 32, 3)),) * 2
+    cheap = train_scene(scene32, small_preset(iterations=3, n_samples=8, rays_per_batch=64),
+                        time_budget=10_000.0, progress=False)
+    assert cheap.final_stride == 1  # a last evaluation that fits scores every pixel
+
+
 def test_progress_evaluations_score_a_regular_subset_of_the_pixels():
     """strided_camera's view renders exactly every k-th pixel of the full view's rays."""
     from train.fit_scene import progress_stride, strided_camera
