@@ -118,7 +118,7 @@ def checkpoint_renderer(path, device: str = "cpu", chunk: int = 2**15,
 
     def render(pose, K, H, W):
         result = render_view(model, pose, K, H, W, config["near"], config["far"],
-                             config["n_samples"], chunk, device, scene_model)
+                             config["n_samples"], chunk, device, scene_model, maps_only=True)
         return result.rgb.cpu().numpy(), result.opacity.cpu().numpy()
 
     return render, config

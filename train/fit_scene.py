@@ -188,7 +188,8 @@ def evaluate(model, scene: Scene, test_idx, near, far, n_samples, chunk, device,
     for i in test_idx:
         K, H, W, offset = strided_camera(scene.camera(i), scene.H, scene.W, stride)
         render = render_view(model, scene.poses[i], K, H, W, near, far, n_samples, chunk,
-                             device, scene.scene_model, prune_below=EVALUATION_PRUNE)
+                             device, scene.scene_model, prune_below=EVALUATION_PRUNE,
+                             maps_only=True)
         target = torch.as_tensor(scene.images[i][offset::stride, offset::stride],
                                  device=device)
         shown = render.rgb + (1.0 - render.opacity[..., None]) * background

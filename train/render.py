@@ -28,7 +28,7 @@ from train.scene_model import warp_rays
 @torch.no_grad()
 def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15,
                 device="cpu", scene_model: SceneModel | None = None,
-                prune_below: float | None = None) -> RenderResult:
+                prune_below: float | None = None, maps_only: bool = False) -> RenderResult:
     """Render one view in fp32 without grad: the torch reference for every other renderer.
 
     pose: [4, 4] camera-to-world (OpenCV axes); intrinsics: [3, 3] K, pixel centres at
@@ -38,13 +38,17 @@ def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15
     scene_model: how rays and samples are warped (`train.scene_model`; None: not at all);
     near and far are then its `sample_range`'s. prune_below: the fast field skips samples whose
     transmittance is below this (`render_rays`; training's evaluations), None: exact.
+    maps_only: the per-sample fields (weights, transmittance, alpha) come back empty, [H, W, 0]:
+    what evaluations need, without H·W·n_samples floats of each (a 1000×664 view at 256 samples
+    held 2 GB of them; the fast field drops them chunk by chunk).
     """
     model.eval()
     K = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32, device=device)
     c2w = torch.as_tensor(np.asarray(pose), dtype=torch.float32, device=device)
     if isinstance(model, NerfMLP):
-        return one_forward_pass(H, W, K, c2w, near, far, n_samples, model, chunksize=chunk,
-                                scene_model=scene_model)
+        result = one_forward_pass(H, W, K, c2w, near, far, n_samples, model, chunksize=chunk,
+                                  scene_model=scene_model)
+        return _maps(result) if maps_only else result
     origins, directions = get_rays(H, W, K, c2w)
     origins, directions, seen = warp_rays(scene_model, origins.reshape(-1, 3),
                                           directions.reshape(-1, 3))
@@ -53,11 +57,23 @@ def render_view(model, pose, intrinsics, H, W, near, far, n_samples, chunk=2**15
                          prune_below=prune_below, scene_model=scene_model)
              for o, d, v in zip(origins.split(rays_per_chunk), directions.split(rays_per_chunk),
                                 seen.split(rays_per_chunk))]
+    if maps_only:
+        parts = [_maps(part) for part in parts]
     return RenderResult(**{
         name: torch.cat([getattr(p, name) for p in parts])
         .reshape(H, W, *getattr(parts[0], name).shape[1:])
         for name in RenderResult.__dataclass_fields__
     })
+
+
+def _maps(result: RenderResult) -> RenderResult:
+    """`result` with its per-sample fields emptied ([..., 0]; `render_view`'s maps_only)."""
+    def empty(t: torch.Tensor) -> torch.Tensor:
+        return t.new_empty((*t.shape[:-1], 0))
+
+    return RenderResult(rgb=result.rgb, depth=result.depth, opacity=result.opacity,
+                        weights=empty(result.weights),
+                        transmittance=empty(result.transmittance), alpha=empty(result.alpha))
 
 
 def render_poses_file(checkpoint, poses_path, out_path, chunk=2**15, device="cpu",
@@ -87,7 +103,7 @@ def render_poses_file(checkpoint, poses_path, out_path, chunk=2**15, device="cpu
                                           disable=not progress)):
         r = render_view(model, pose, K, H, W, render_config["near"], render_config["far"],
                         render_config["n_samples"], chunk, device,
-                        SceneModel.from_dict(render_config["scene_model"]))
+                        SceneModel.from_dict(render_config["scene_model"]), maps_only=True)
         images.append(r.rgb.cpu().numpy())
         depth.append(r.depth.cpu().numpy())
         opacity.append(r.opacity.cpu().numpy())

@@ -90,3 +90,21 @@ def test_an_unwritable_output_fails_before_the_checkpoint_is_even_read(tmp_path)
         render_poses_file(tmp_path / "absent.pt", tmp_path / "p.npz", tmp_path / "out.npz")
     with pytest.raises(UserError, match="does not exist"):
         render_poses_file(tmp_path / "absent.pt", tmp_path / "p.npz", tmp_path / "x" / "o.npz")
+
+
+def test_maps_only_keeps_the_pixels_maps_and_drops_the_samples(scene12):
+    """maps_only (what evaluations need): the same rgb, depth and opacity to the bit, without
+    the [H, W, N] per-sample fields (a 1000×664 view at 256 samples held 2 GB of them)."""
+    field = _fast_field(scene12)
+    full = render_view(field, scene12.poses[1], scene12.intrinsics, 12, 10, NEAR, FAR, 16,
+                       chunk=16 * 7)
+    maps = render_view(field, scene12.poses[1], scene12.intrinsics, 12, 10, NEAR, FAR, 16,
+                       chunk=16 * 7, maps_only=True)
+    for name in ("rgb", "depth", "opacity"):
+        torch.testing.assert_close(getattr(maps, name), getattr(full, name), atol=0, rtol=0)
+    for name in ("weights", "transmittance", "alpha"):
+        assert getattr(maps, name).numel() == 0, name
+    mlp = NerfMLP(NerfConfig(width=16, color_width=8))
+    maps = render_view(mlp, scene12.poses[0], scene12.intrinsics, 12, 12, NEAR, FAR, 8,
+                       maps_only=True)
+    assert maps.rgb.shape == (12, 12, 3) and maps.weights.numel() == 0
