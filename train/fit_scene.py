@@ -359,6 +359,7 @@ def train_scene(
     checkpoint_every: float = CHECKPOINT_EVERY,
     target_psnr: float | None = None,
     world: World = SINGLE,
+    started_at: float | None = None,
 ) -> SceneFitResult:
     """Train a NeRF on `scene` with `preset`; writes checkpoint.pt before the first step,
     at every evaluation and every `checkpoint_every` seconds between them.
@@ -370,10 +371,15 @@ def train_scene(
     or weights that turn NaN raise UserError, keeping the last good checkpoint.
     world: the ranks of a data-parallel run (train.distributed); rank 0 alone evaluates,
     writes and shows progress, and its clock and stop decisions hold for every rank.
+    started_at: time.perf_counter() when the command started, so that the run's clock (and
+    time_budget) counts loading the views and building the model too; None: from the first
+    step's set-up.
     """
     main = world.is_main()
     progress = progress and main
     run = _start(scene, preset, out_dir, holdout, torch.device(device), resume, progress, world)
+    if started_at is not None:
+        run.started = started_at
     state, step = run.state, choose_step(preset)
     if resume is None and main:  # the curve starts at the untrained model, so progress is visible;
         mean, per_view, _ = run.evaluate(stride=None)  # its checkpoint proves the folder is

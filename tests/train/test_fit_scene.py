@@ -174,6 +174,17 @@ def test_a_last_evaluation_too_dear_for_the_budget_scores_a_subset(scene32, monk
     assert cheap.final_stride == 1  # a last evaluation that fits scores every pixel
 
 
+def test_a_time_budget_counts_from_the_command_s_start(scene32, monkeypatch):
+    """Fake clock: a step takes 1 s, an evaluation 1 s. `started_at` 40 s before train_scene
+    is called (loading the views, building the model: what `nerf-train scene` did first) is
+    counted: a 100 s budget trains ~60 steps, and the run's seconds include the 40."""
+    fake_clock(monkeypatch, step=1.0, evaluation=1.0)
+    preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8, rays_per_batch=64)
+    result = train_scene(scene32, preset, time_budget=100.0, progress=False, started_at=-40.0)
+    assert 95.0 <= result.seconds <= 105.0, result.seconds
+    assert 50 <= result.iteration <= 60, result.iteration
+
+
 def test_progress_evaluations_score_a_regular_subset_of_the_pixels():
     """strided_camera's view renders exactly every k-th pixel of the full view's rays."""
     from train.fit_scene import progress_stride, strided_camera
