@@ -287,6 +287,16 @@ class _Run:
             stride += 1
         return stride
 
+    def closing(self, now: float, iteration: int, time_budget: float | None
+                ) -> tuple[int, bool]:
+        """(the last evaluation's stride, whether to measure its cost again first). The
+        budget holds the last evaluation too: training stops that much early, by an estimate
+        that a progress evaluation first brings up to date when it is older than ESTIMATE_AGE
+        iterations."""
+        final = self.final_stride(time_budget)
+        closing = time_budget is not None and now + self.final_estimate(final) >= time_budget
+        return final, closing and iteration - self.estimated_at > ESTIMATE_AGE
+
     def may_evaluate(self, elapsed: float) -> bool:
         """Whether a periodic evaluation keeps evaluating within the preset's eval_share of
         this process's wall time (the mean evaluation's cost, spent again now, counted). The
@@ -377,9 +387,8 @@ def train_scene(
     """
     main = world.is_main()
     progress = progress and main
-    run = _start(scene, preset, out_dir, holdout, torch.device(device), resume, progress, world)
-    if started_at is not None:
-        run.started = started_at
+    run = _start(scene, preset, out_dir, holdout, torch.device(device), resume, progress, world,
+                 started_at)
     state, step = run.state, choose_step(preset)
     if resume is None and main:  # the curve starts at the untrained model, so progress is visible;
         mean, per_view, _ = run.evaluate(stride=None)  # its checkpoint proves the folder is
@@ -394,12 +403,7 @@ def train_scene(
                                 f"(try a smaller --lr); training stopped, {run.kept()}")
             periodic = iteration % preset.eval_every == 0
             now = run.elapsed()
-            # the budget holds the last evaluation too: training stops that much early, by an
-            # estimate that a progress evaluation first brings up to date when it is old
-            final = run.final_stride(time_budget)
-            closing = (time_budget is not None
-                       and now + run.final_estimate(final) >= time_budget)
-            stale = closing and iteration - run.estimated_at > ESTIMATE_AGE
+            final, stale = run.closing(now, iteration, time_budget)
             elapsed, signum, periodic, final_cost, stale = distributed.from_main(
                 world, now, stop.signum or 0, (periodic and run.may_evaluate(now)) or stale,
                 run.final_estimate(final), stale)
@@ -423,6 +427,18 @@ def train_scene(
                 break
     bar.close()
     seconds = run.elapsed()
+    mean, per_view, renders = _last_evaluation(run, renders, iteration, time_budget, main)
+    state.model.eval()
+    return SceneFitResult(model=state.model.cpu(), test_psnr=mean, per_view=per_view,
+                          curve=run.curve, time_curve=run.time_curve, seconds=seconds,
+                          iteration=iteration, test_renders=[_cpu(r) for r in renders],
+                          final_stride=run.last_stride)
+
+
+def _last_evaluation(run: _Run, renders: list, iteration: int, time_budget: float | None,
+                     main: bool) -> tuple[float, list[float], list]:
+    """(mean, per-view PSNR, renders) the run reports: the loop's last evaluation's, or one
+    made now when the loop ended without one at the last evaluation's stride."""
     mean, per_view = run.last
     final = run.final_stride(time_budget) if main else 1
     if main and not renders:  # resumed at the end already: evaluate once for the report
@@ -430,11 +446,7 @@ def train_scene(
     elif main and run.last_stride != final:  # --target-psnr reached at a progress evaluation
         mean, per_view, renders = run.evaluate(final)
         run.record(iteration, mean, per_view)
-    state.model.eval()
-    return SceneFitResult(model=state.model.cpu(), test_psnr=mean, per_view=per_view,
-                          curve=run.curve, time_curve=run.time_curve, seconds=seconds,
-                          iteration=iteration, test_renders=[_cpu(r) for r in renders],
-                          final_stride=run.last_stride)
+    return mean, per_view, renders
 
 
 def _progress_bar(run: _Run, preset: ScenePreset, time_budget: float | None, progress: bool):
@@ -463,10 +475,11 @@ def _show(bar, run: _Run, iteration: int, loss: float, time_budget: float | None
 
 
 def _start(scene: Scene, preset: ScenePreset, out_dir, holdout, device: torch.device, resume,
-           progress: bool, world: World = SINGLE) -> _Run:
+           progress: bool, world: World = SINGLE, started_at: float | None = None) -> _Run:
     """Seed, split the views, build (or resume) the model and its optimiser, and the state
     the steps share. The order fixes what the seeded random streams produce: keep it. Every
-    rank builds the same model; only rank 0 has an out_dir, so only it writes."""
+    rank builds the same model; only rank 0 has an out_dir, so only it writes. The run's
+    clock starts at started_at (`train_scene`), else now."""
     out_dir = out_dir if world.is_main() else None
     preset.validate()
     tune_allocator()
@@ -495,6 +508,8 @@ def _start(scene: Scene, preset: ScenePreset, out_dir, holdout, device: torch.de
     run.state.generator = distributed.rank_generator(preset.seed, world, generator)
     distributed.broadcast_module(world, model)
     run.started = run.saved_at = time.perf_counter()
+    if started_at is not None:
+        run.started = started_at
     if out_dir is not None:  # what a save killed mid-write (SIGKILL) left behind
         for stale in Path(out_dir).glob(".checkpoint.*.pt"):
             stale.unlink(missing_ok=True)
