@@ -1,5 +1,7 @@
 """train/llff.py: LLFF folders on hand-made fixtures (poses_bounds.npy + images_N/), the
-every-8th-view split, the forward normalisation, and the bad inputs."""
+every-8th-view split, the forward normalisation, the scene model the cameras choose (forward,
+or unbounded for a ring of them), nerfstudio's images_N/ copies beside a transforms.json, and
+the bad inputs."""
 
 from __future__ import annotations
 
@@ -316,7 +318,6 @@ def test_the_downscale_of_a_folder_whose_first_image_is_broken_is_left_to_the_lo
     assert downscale_for_width(root, FULL_W // 2) is None
     with pytest.raises(UserError, match="IMG_000"):
         load_scene(root, downscale=2, split="test")  # view 0 is a test view
-
 
 
 def ring_rows(n_views: int) -> np.ndarray:
