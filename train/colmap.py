@@ -120,7 +120,8 @@ def load_colmap(path: str | os.PathLike, split: str | None = None, downscale: in
     view_intrinsics = None if np.allclose(K, K[:1]) else K.astype(np.float32)
     names = [str(PurePosixPath(views[i].name).with_suffix("")) for i in chosen]
     real = alpha is None and not shows_background(images, background)
-    kind = choose_scene_model(scene_model, is_forward_facing(poses), path, real)
+    kind = choose_scene_model(scene_model, is_forward_facing(poses, intrinsics[0], (H, W)),
+                              path, real)
     # the NDC reference is the capture's first view, whichever views the split holds
     make = {FORWARD: forward_scene, UNBOUNDED: unbounded_scene}.get(kind, object_scene)
     scene = make(images, poses, intrinsics[0], bounds, chosen, names, str(path), background)

@@ -268,7 +268,8 @@ def load_transforms(
         # file's cameras (a test split's few views may all face one way)
         every = read_split(path, ALL) if data.split != ALL else data
         all_poses = np.stack([frame.pose for frame in every.frames])
-        kind = choose_scene_model(scene_model, real and is_forward_facing(all_poses), path, real)
+        facing = is_forward_facing(all_poses, file_Ks[0], file_sizes[0])
+        kind = choose_scene_model(scene_model, real and facing, path, real)
     if kind in (FORWARD, UNBOUNDED):
         if scale != 1.0:
             raise UserError(f"--scale: {path} is a real capture, whose scale its {kind} "

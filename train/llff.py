@@ -133,7 +133,7 @@ def load_llff(path: str | os.PathLike, split: str | None = None, downscale: int 
     f = focal * W / full_W
     K = from_file_intrinsics([[f, 0.0, 0.5 * W], [0.0, f, 0.5 * H], [0.0, 0.0, 1.0]])
     images = np.stack(images)
-    kind = choose_scene_model(scene_model, is_forward_facing(poses), path,
+    kind = choose_scene_model(scene_model, is_forward_facing(poses, K, (H, W)), path,
                               real=not shows_background(images, background))
     make = {FORWARD: forward_scene, UNBOUNDED: unbounded_scene}.get(kind, object_scene)
     return make(images, poses, K, bounds, chosen, [files[i].stem for i in chosen], str(path),
@@ -146,16 +146,31 @@ forward-facing capture (LLFF's captures stay within about 20°; a 360° capture'
 direction is short and points nowhere in particular)."""
 
 
-def is_forward_facing(poses) -> bool:
+def is_forward_facing(poses, K=None, hw: tuple[int, int] | None = None) -> bool:
     """Whether every camera's viewing direction (its +z axis) lies within FORWARD_MAX_ANGLE
-    degrees of the mean viewing direction. poses: [N, 4, 4] camera-to-world, OpenCV axes."""
-    axes = np.asarray(poses, np.float64)[:, :3, 2]
-    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    degrees of the mean viewing direction, and (given the cameras' K and image (H, W)) every
+    ray through an image corner goes forward along it: the forward warp's NDC cannot hold one
+    that does not (`_check_rays_go_forward`; a very wide lens). poses: [N, 4, 4]
+    camera-to-world, OpenCV axes."""
+    poses = np.asarray(poses, np.float64)
+    axes = poses[:, :3, 2] / np.linalg.norm(poses[:, :3, 2], axis=1, keepdims=True)
     mean = axes.mean(axis=0)
     length = np.linalg.norm(mean)
     if length < 1e-6:
         return False
-    return bool((axes @ (mean / length) > math.cos(math.radians(FORWARD_MAX_ANGLE))).all())
+    mean /= length
+    if not (axes @ mean > math.cos(math.radians(FORWARD_MAX_ANGLE))).all():
+        return False
+    if K is None or hw is None:
+        return True
+    rays = _corner_rays(K, *hw) @ poses[:, :3, :3].transpose(0, 2, 1)  # [N, 4, 3] in the world
+    return bool((rays @ mean > 0).all())
+
+
+def _corner_rays(K, H: int, W: int) -> np.ndarray:
+    """[4, 3] directions (camera axes) of the rays through the outer corners of an H×W image."""
+    corners = np.array([[u, v, 1.0] for u in (-0.5, W - 0.5) for v in (-0.5, H - 0.5)])
+    return corners @ np.linalg.inv(np.asarray(K, np.float64)).T
 
 
 OBJECT_NEAR_MARGIN = 0.9
@@ -242,9 +257,9 @@ def _check_rays_go_forward(world_poses: np.ndarray, K: np.ndarray, H: int, W: in
     """UserError naming the first view with a ray that does not go forward (+z) in the
     normalised frame: NDC divides by a ray's z (`export/format/scene_model.py`), so such a
     view (a capture all around, asked for `--scene forward`) cannot be warped."""
-    corners = np.array([[u, v, 1.0] for u in (-0.5, W - 0.5) for v in (-0.5, H - 0.5)])
+    corners = _corner_rays(K, H, W)
     for index, pose in enumerate(world_poses):
-        rays = corners @ np.linalg.inv(K).T @ np.asarray(pose)[:3, :3].T
+        rays = corners @ np.asarray(pose)[:3, :3].T
         if (rays[:, 2] <= 0).any():
             angle = math.degrees(math.acos(np.clip(pose[2, 2], -1.0, 1.0)))
             raise UserError(f"{source}: view {index} looks {angle:.0f}° away from the cameras' "

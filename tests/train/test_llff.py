@@ -411,3 +411,15 @@ def test_downscale_reads_a_transforms_json_s_images_n_copies(tmp_path, capsys):
     resized = load_scene(path, split="all", downscale=2)
     np.testing.assert_allclose(resized.images[3, 0, 0], [(20 + 30) / 255] * 3, atol=1e-6)
     np.testing.assert_allclose(resized.intrinsics, scene.intrinsics, rtol=1e-6)  # the same K
+
+
+def test_cameras_that_face_one_way_but_see_behind_it_are_not_forward(tmp_path):
+    """A fan of cameras within a few degrees of each other whose lenses see ~174° (an
+    undistorted fisheye's pinhole): some of their rays go back along the mean direction, which
+    NDC cannot hold, so the capture is unbounded rather than refused by its own choice."""
+    rows, _ = llff_rows(10)
+    rows[:, 14] = 2.0  # hwf's focal: 2 px for 60 px wide views
+    root, _ = write_llff(tmp_path / "wide", n_views=10, rows=rows)
+    assert load_scene(root, downscale=2).scene_model.kind == UNBOUNDED
+    with pytest.raises(UserError, match="--scene unbounded"):
+        load_scene(root, downscale=2, scene_model="forward")
