@@ -20,7 +20,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
 
 from export.format.cli import (OneLineArgumentParser, int_list, non_negative_int,
                                positive_float, positive_int)
@@ -271,14 +270,12 @@ def trained_size(data: Path, split: str, metadata: dict, quiet: bool = False
     copies (`transforms.downscaled_path`) of that width if the first frame has some, else that
     width; (None, None) (the files' size) when they are that wide already or the model
     records no width."""
+    from train.images import image_size
     from train.transforms import downscaled_path, read_split
 
-    def width_of(path: Path) -> int | None:
-        try:
-            with Image.open(path) as image:
-                return image.size[0]
-        except (OSError, UnidentifiedImageError):
-            return None  # the loader names a broken file in one line
+    def width_of(path: Path) -> int | None:  # None: the loader names a broken file
+        size = image_size(path)
+        return None if size is None else size[0]
 
     width = metadata.get("width")
     first = read_split(data, split).frames[0].image_path

@@ -41,7 +41,7 @@ from export.format.errors import UserError, check_memory
 from export.format.posefile import (check_images, check_poses, composite, read_npz, read_posed_npz,
                                     write_posed_npz)
 from export.format.scene_model import FORWARD, OBJECT, UNBOUNDED
-from train.images import read_image, shows_background
+from train.images import image_size, read_image, shows_background
 from train.colmap import is_colmap_folder, load_colmap
 from train.llff import (choose_scene_model, forward_scene, is_forward_facing, is_llff_folder,
                         load_llff, unbounded_scene)
@@ -219,10 +219,8 @@ def load_transforms(
     """A nerf_synthetic folder or a nerfstudio / instant-ngp transforms.json (`train.transforms`
     reads and checks the files; its docstring says what every key means).
 
-    downscale: N reads each frame's image from the folder beside its own named with "_N"
-    (`transforms.downscaled_path`: images/frame_1.png -> images_N/frame_1.png, the copies
-    ns-process-data writes), its K scaled from the full-size image's; a frame without that
-    copy is loaded as with size = its width // N. Not with size.
+    downscale: N reads each frame's copy in images_N/ (`transforms.downscaled_path`, what
+    ns-process-data writes), K scaled from the full image's; without a copy, size = width // N.
 
     split: `transforms.read_split`'s (None: "train" where the data has one, else "all").
     Frames keep the JSON's order (lego_100.npz does: r_0 … r_6, r_8, …). Each image
@@ -244,11 +242,6 @@ def load_transforms(
     data = read_split(path, split)
     synthetic = data.kind == "nerf_synthetic"
     scale = (BLENDER_SCALE if synthetic else 1.0) if scale is None else scale
-    if downscale is not None and size is not None:
-        raise UserError(f"--downscale {downscale} and --size {size}: {path}'s views take one "
-                        f"(images_N by factor, or a width)")
-    if downscale is not None and (isinstance(downscale, bool) or downscale < 1):
-        raise UserError(f"--downscale must be a positive integer, got {downscale!r}")
     images, alphas, Ks, file_Ks, file_sizes, has_alpha = _load_views(data, size, background,
                                                                      downscale)
     poses = np.stack([frame.pose for frame in data.frames])
@@ -299,6 +292,11 @@ def _load_views(data, size: int | None, background, downscale: int | None = None
     `background` at full resolution and resized to width `size` (or read from its images_N
     copy, `load_transforms`' downscale): (images [N][H, W, 3], alphas [N][H, W], K per view at
     the loaded size, K and (H, W) per view at the file's size, whether any frame had alpha)."""
+    if downscale is not None and size is not None:
+        raise UserError(f"--downscale {downscale} and --size {size}: {data.sources[0]}'s views "
+                        f"take one (images_N by factor, or a width)")
+    if downscale is not None and (isinstance(downscale, bool) or downscale < 1):
+        raise UserError(f"--downscale must be a positive integer, got {downscale!r}")
     images, alphas, Ks, file_Ks, file_sizes, has_alpha, first = [], [], [], [], [], False, None
     for frame in data.frames:
         copy = downscaled_path(frame.image_path, downscale) if downscale else None
@@ -339,12 +337,11 @@ def _full_size(frame) -> tuple[int, int]:
     """(H, W) of a frame's full-size image: its w, h keys, else the file's header."""
     if "w" in frame.camera and "h" in frame.camera:
         return int(frame.camera["h"]), int(frame.camera["w"])
-    try:
-        with Image.open(frame.image_path) as image:
-            return image.size[1], image.size[0]
-    except (OSError, ValueError):
+    size = image_size(frame.image_path)
+    if size is None:
         raise UserError(f"{frame.where} ({frame.image_path}): not an image Pillow can read "
-                        f"(the full-size image gives its downscaled copy's intrinsics)") from None
+                        f"(the full-size image gives its downscaled copy's intrinsics)")
+    return size[1], size[0]
 
 
 def _copy_intrinsics(frame, copy: Path, K: np.ndarray, full: tuple[int, int],

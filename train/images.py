@@ -46,6 +46,16 @@ def read_image(path: str | os.PathLike, where: str | None = None) -> np.ndarray:
     return pixels
 
 
+def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(width, height) of an image file from its header, or None when it cannot be read (the
+    caller, or `read_image` later, names the file)."""
+    try:
+        with Image.open(path) as image:
+            return image.size
+    except (OSError, ValueError, UnidentifiedImageError):
+        return None
+
+
 def _pixels(img: Image.Image) -> np.ndarray:
     if img.mode == "P":
         img = img.convert("RGBA" if "transparency" in img.info else "RGB")

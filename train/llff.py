@@ -42,7 +42,7 @@ from export.format.errors import UserError
 from export.format.scene_model import (FORWARD, OBJECT, UNBOUNDED, SceneModel,
                                        forward_normalisation, forward_scene_model,
                                        unbounded_normalisation)
-from train.images import IMAGE_SUFFIXES, read_image, shows_background
+from train.images import IMAGE_SUFFIXES, image_size, read_image, shows_background
 from train.scene import Scene
 
 POSES_FILE = "poses_bounds.npy"
@@ -297,13 +297,8 @@ def downscale_for_width(path: str | os.PathLike, width: int) -> tuple[int, str] 
     neither does. where: the folder, for a note. Reads image headers only."""
     def first_width(folder: Path) -> int | None:
         files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            return None
-        try:
-            with Image.open(files[0]) as image:
-                return image.size[0]
-        except (OSError, ValueError):  # not an image: the loader names it, in one line
-            return None
+        size = image_size(files[0]) if files else None  # None: the loader names a broken one
+        return None if size is None else size[0]
 
     path = Path(path)
     for folder in sorted(path.glob("images_*")):

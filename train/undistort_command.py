@@ -27,12 +27,11 @@ import shutil
 import time
 from pathlib import Path, PurePosixPath
 
-from PIL import Image, UnidentifiedImageError
-
 from export.format.conventions import to_file_intrinsics
 from export.format.errors import UserError, atomic_folder, check_folder_writable
 from train.colmap import is_colmap_folder
 from train.colmap_files import CAMERA_MODELS, MODEL_IDS, model_folder, read_model
+from train.images import image_size
 from train.poses_command import next_hint
 from train.transforms import DISTORTION_KEYS, INTRINSIC_KEYS, is_transforms_source, read_lenses
 
@@ -180,11 +179,10 @@ def colmap_lens(frame, width: int, height: int) -> tuple[str, list[float]]:
 
 
 def _image_size(frame) -> tuple[int, int]:
-    try:
-        with Image.open(frame.image_path) as image:
-            return image.size
-    except (OSError, UnidentifiedImageError):
-        raise UserError(f"{frame.image_path}: cannot be read as an image") from None
+    size = image_size(frame.image_path)
+    if size is None:
+        raise UserError(f"{frame.image_path}: cannot be read as an image")
+    return size
 
 
 def _undistort_transforms(source: Path, out: Path) -> int:
