@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 from export.format.progress import progress_bar
 
 from export.format.conventions import psnr_from_mse
@@ -455,9 +456,18 @@ def _progress_bar(run: _Run, preset: ScenePreset, time_budget: float | None, pro
     if time_budget is None:
         return progress_bar(desc=f"nerf {preset.name}", unit="it", disable=not progress,
                     dynamic_ncols=True, initial=run.start_iteration, total=preset.iterations)
+    # the bar starts at the seconds already counted (a resumed run's, the command's loading):
+    # tqdm's own estimate, a rate over its updates, would take that start for speed
+    seconds = min(run.elapsed(), time_budget)
     return progress_bar(desc=f"nerf {preset.name}", unit="s", disable=not progress, dynamic_ncols=True,
-                initial=min(run.seconds_before, time_budget), total=time_budget,
-                bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{remaining} left{postfix}]")
+                initial=seconds, total=time_budget, postfix=_time_left(time_budget - seconds),
+                bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s{postfix}")  # ", " + postfix
+
+
+def _time_left(seconds: float) -> str:
+    """A time budget's bar: the time left is the budget less the seconds run, not a rate's
+    estimate."""
+    return f"{tqdm.format_interval(max(0.0, seconds))} left"
 
 
 def _show(bar, run: _Run, iteration: int, loss: float, time_budget: float | None) -> None:
@@ -470,8 +480,10 @@ def _show(bar, run: _Run, iteration: int, loss: float, time_budget: float | None
         bar.set_postfix(postfix, refresh=False)
         bar.update(1)
     else:
-        bar.set_postfix({"it": iteration, **postfix}, refresh=False)
-        bar.update(min(run.elapsed(), time_budget) - bar.n)
+        seconds = min(run.elapsed(), time_budget)
+        shown = ", ".join(f"{k}={v}" for k, v in {"it": iteration, **postfix}.items())
+        bar.set_postfix_str(f"{_time_left(time_budget - seconds)}, {shown}", refresh=False)
+        bar.update(seconds - bar.n)
 
 
 def _start(scene: Scene, preset: ScenePreset, out_dir, holdout, device: torch.device, resume,

@@ -185,6 +185,25 @@ def test_a_time_budget_counts_from_the_command_s_start(scene32, monkeypatch):
     assert 50 <= result.iteration <= 60, result.iteration
 
 
+def test_a_time_budget_s_bar_shows_the_budget_less_the_seconds_run(scene32, monkeypatch,
+                                                                  capsys):
+    """Fake clock, 40 s counted before train_scene (the command's loading): the bar starts at
+    40 of the 100 s, and the time left it shows is the budget less the seconds run, in every
+    line it prints (a log's lines here: stderr is not a terminal). tqdm's own estimate, a rate
+    over its updates, took the 40 s start for speed and showed less time left than there was."""
+    import re
+
+    fake_clock(monkeypatch, step=1.0, evaluation=1.0)
+    preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8, rays_per_batch=64)
+    capsys.readouterr()
+    train_scene(scene32, preset, time_budget=100.0, progress=True, started_at=-40.0)
+    shown = re.findall(r"(\d+)/100 s, (\d+):(\d+) left", capsys.readouterr().err)
+    assert len(shown) >= 2, shown  # the bar's first line and its last
+    assert 40 <= int(shown[0][0]) <= 42  # the 40, and the untrained model's evaluation
+    for seconds, minutes, rest in shown:
+        assert abs(100 - int(seconds) - (60 * int(minutes) + int(rest))) <= 1, shown
+
+
 def test_progress_evaluations_score_a_regular_subset_of_the_pixels():
     """strided_camera's view renders exactly every k-th pixel of the full view's rays."""
     from train.fit_scene import progress_stride, strided_camera

@@ -226,7 +226,7 @@ def test_a_full_disk_is_one_line_and_leaves_no_temporary(tmp_path, scene, monkey
 def test_progress_under_a_time_budget_counts_seconds_and_never_shows_nan(scene, capsys):
     train_scene(scene, _preset(iterations=1_000_000, eval_every=1_000_000), time_budget=1.0)
     err = capsys.readouterr().err
-    assert "nan" not in err and " s [" in err and "left" in err and "it=" in err
+    assert "nan" not in err and "/1 s, " in err and "left" in err and "it=" in err
     assert "1000000" not in err  # the iteration total is not the bar's
 
 
