@@ -26,6 +26,7 @@ from export.format.cli import (OneLineArgumentParser, int_at_least, non_negative
 from export.format.errors import UserError, check_writable, cli_entry
 from export.format.occupancy import OccupancyGrid
 from export.format.runtime import DEFAULT_CHUNK, open_model, read_metadata, resolve_providers
+from export.format.scene_model import UNBOUNDED_GEOMETRY_EXTENT, SceneModel
 from viewer.headless import HeadlessRenderer
 from viewer.rays import get_rays
 
@@ -90,7 +91,10 @@ def _add_geometry_arguments(parser: OneLineArgumentParser) -> None:
                           help="grid points along the box's longest side (cubic cells)")
     geometry.add_argument("--threshold", type=_threshold, default="auto",
                           metavar="auto|SIGMA",
-                          help="iso-level of the density σ (per world unit). Default auto: "
+                          help="iso-level of the density σ (per world unit; a forward "
+                               "scene's per unit of NDC depth, an unbounded scene's per unit "
+                               "of its sample spacing s, the world's inside the unit cube). "
+                               "Default auto: "
                                "calibrated on the model, the σ whose surface's silhouette best "
                                f"matches the model's own renders (opacity > "
                                f"{threshold.SURFACE_OPACITY}) of {threshold.CALIBRATION_VIEWS} "
@@ -102,8 +106,13 @@ def _add_geometry_arguments(parser: OneLineArgumentParser) -> None:
                                "held-out silhouettes")
     geometry.add_argument("--box", type=mesh.parse_box, default=None,
                           metavar="auto|x0,y0,z0,x1,y1,z1",
-                          help="region to mesh, world units (default auto: the occupancy grid's "
-                               "box when the model has one, else scene_center ± scene_radius)")
+                          help="region to mesh, and with --points the points to keep, in the "
+                               "data file's frame (default auto: the occupancy grid's box when "
+                               "the model has one, else scene_center ± scene_radius; a forward "
+                               "scene's whole NDC frustum up to its last sample; an unbounded "
+                               "scene's cube ±"
+                               f"{UNBOUNDED_GEOMETRY_EXTENT:g} about its centre in the model's "
+                               "frame, where the farthest camera is at 1)")
     geometry.add_argument("--min-component", type=non_negative_int, default=None, metavar="N",
                           help="drop floaters: connected blobs of fewer than N grid points above "
                                "the threshold (default: "
@@ -204,13 +213,26 @@ def _write_mesh(args, model, source: str) -> None:
     start = time.perf_counter()
     occupancy = OccupancyGrid.from_metadata(model.metadata, source)
     frame = model.metadata["data_from_world"]
-    box = (mesh.box_from_data_frame(args.box, frame) if args.box
-           else mesh.scene_box(model.metadata, occupancy, source))
+    scene_model = SceneModel.from_dict(model.metadata.get("scene_model"), source)
+    world_box = mesh.box_from_data_frame(args.box, frame) if args.box else None
+    if world_box is None:
+        box = mesh.scene_box(model.metadata, occupancy, source)
+    else:
+        box = mesh.warped_box(world_box, scene_model) if scene_model.warped else world_box
     min_component = (mesh.default_min_component(args.resolution) if args.min_component is None
                      else args.min_component)
 
     def infer(points, directions):
-        return model.run(points, directions, chunk=args.chunk)
+        rgb, sigma = model.run(points, directions, chunk=args.chunk)
+        if not scene_model.warped:
+            return rgb, sigma
+        sigma = scene_model.sample_density(points, np.reshape(sigma, -1))
+        keep = mesh.in_warped_space(scene_model, points)  # beyond its end: no world there
+        if world_box is not None:  # the warped box's corners lie outside the asked one
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                world = scene_model.unwarp_points(np.where(keep[:, None], points, 0.0))
+            keep &= mesh.inside_box(world, world_box)
+        return rgb, np.where(keep, sigma, 0.0).astype(np.float32)
 
     bars = []  # made at the first call, when the number of points to evaluate is known
 
@@ -227,16 +249,18 @@ def _write_mesh(args, model, source: str) -> None:
             bar.close()
     seconds = time.perf_counter() - start
     skipped = " (the rest: empty in the occupancy grid)" if occupancy is not None else ""
-    print(f"σ on {'×'.join(map(str, grid.shape))} points over box {box}: {grid.evaluated:,} "
-          f"evaluated{skipped} in {seconds:.1f} s, σ from {grid.sigma.min():.3g} to "
-          f"{grid.sigma.max():.3g}")
+    space = "" if not scene_model.warped else f" of the {scene_model.kind} scene's warped space"
+    print(f"σ on {'×'.join(map(str, grid.shape))} points over box {box}{space}: "
+          f"{grid.evaluated:,} evaluated{skipped} in {seconds:.1f} s, σ from "
+          f"{grid.sigma.min():.3g} to {grid.sigma.max():.3g}")
     sigma, auto = args.threshold, ""
     if sigma is None:
         calibration = calibrate_on_training_views(model, grid)
         sigma = calibration.threshold
         auto = (f" (auto: its surface covers the model's own silhouettes of "
                 f"{threshold.CALIBRATION_VIEWS} training views with IoU {calibration.iou:.3f})")
-    result, dropped = mesh.extract_mesh(infer, grid, sigma, min_component, args.chunk)
+    result, dropped = mesh.extract_mesh(infer, grid, sigma, min_component, args.chunk,
+                                        scene_model)
     mesh.write_mesh(args.mesh, mesh.in_data_frame(result, frame))
     size_mb = args.mesh.stat().st_size / 1e6
     print(f"threshold σ = {sigma:.4g}{auto}: {len(result.vertices):,} vertices, "
@@ -261,13 +285,15 @@ def calibrate_on_training_views(model, grid: mesh.SigmaGrid) -> threshold.Calibr
     poses = np.asarray(metadata["poses"], np.float64)
     views = np.unique(np.linspace(0, len(poses) - 1, threshold.CALIBRATION_VIEWS).round()
                       .astype(int))
+    scene_model = SceneModel.from_dict(metadata.get("scene_model"))
     ray_sigma, silhouette = [], []
     with HeadlessRenderer(model) as renderer:
         for pose in poses[views]:
             frame = renderer.render(pose, h, w, K)
             origins, directions = get_rays(h, w, K, pose)
             ray_sigma.append(threshold.ray_max_sigma(grid, origins, directions,
-                                                float(metadata["near"]), float(metadata["far"])))
+                                                     float(metadata["near"]),
+                                                     float(metadata["far"]), scene_model))
             silhouette.append(frame.opacity.reshape(-1) > threshold.SURFACE_OPACITY)
     return threshold.calibrate_threshold(np.concatenate(ray_sigma), np.concatenate(silhouette))
 
@@ -276,14 +302,19 @@ def _write_points(args, model) -> None:
     metadata = model.metadata
     H, W = int(metadata["height"]), int(metadata["width"])
     K = np.asarray(metadata["intrinsics"], np.float64)
+    scene_model = SceneModel.from_dict(metadata.get("scene_model"))
     rng = np.random.default_rng(0)
-    points, colors = [], []
+    points, colors, outside = [], [], 0
     with HeadlessRenderer(model) as renderer:
         for pose in progress_bar(metadata["poses"], desc="views", unit="view", disable=None):
             frame = renderer.render(pose, H, W, K)
             origins, directions = get_rays(H, W, K, pose)
             view_points, view_colors = mesh.depth_points(origins, directions, frame.depth,
-                                                         frame.opacity, frame.rgb)
+                                                         frame.opacity, frame.rgb,
+                                                         scene_model=scene_model)
+            keep = _in_points_box(args.box, metadata, view_points)
+            outside += int((~keep).sum())
+            view_points, view_colors = view_points[keep], view_colors[keep]
             if args.per_view is not None and len(view_points) > args.per_view:
                 pick = rng.choice(len(view_points), args.per_view, replace=False)
                 view_points, view_colors = view_points[pick], view_colors[pick]
@@ -291,11 +322,28 @@ def _write_points(args, model) -> None:
             colors.append(view_colors)
     points, colors = np.concatenate(points), np.concatenate(colors)
     if len(points) == 0:
+        beyond = f" inside --box {args.box}" if args.box else ""
         raise UserError(f"{args.checkpoint}: no ray of the {len(metadata['poses'])} training "
-                        f"views has opacity > {mesh.POINT_MIN_OPACITY}: no points to write")
+                        f"views has opacity > {mesh.POINT_MIN_OPACITY}{beyond}: no points to "
+                        "write")
     mesh.write_points(args.points, to_data_frame(points, metadata["data_from_world"]), colors)
     print(f"{len(points):,} points from {len(metadata['poses'])} views (opacity > "
           f"{mesh.POINT_MIN_OPACITY}) -> {args.points} ({args.points.stat().st_size / 1e6:.1f} MB)")
+    if outside:
+        default = mesh.default_points_box(metadata)
+        where = (f"--box {args.box}" if args.box else
+                 f"the cube ±{default.upper[0]:g} about the unbounded scene's centre (the "
+                 "farthest camera at 1; --box to choose, in the data's frame)")
+        print(f"{outside:,} points outside {where} left out")
+
+
+def _in_points_box(box, metadata: dict, points: np.ndarray) -> np.ndarray:
+    """[n] bool: the model-frame points `--points` keeps: inside --box (the data file's frame)
+    when given, else inside `mesh.default_points_box` (all of them for most models)."""
+    if box is not None:
+        return mesh.inside_box(to_data_frame(points, metadata["data_from_world"]), box)
+    default = mesh.default_points_box(metadata)
+    return np.ones(len(points), bool) if default is None else mesh.inside_box(points, default)
 
 
 def _check(parity, model, output: Path, chunk: int, provider: str) -> int:

@@ -16,6 +16,19 @@ scale again), so the mesh lines up with the user's cameras. `--box` is given in 
 
 Threshold: the σ of the surface, `export.threshold` (calibrated on the model by default).
 
+Warped scene models (`export.format.scene_model`: forward, unbounded): σ's grid lies in the
+network's space (NDC, the contracted cube), where the field's own resolution is (a world grid
+would spend its points on the far room of a forward scene, or miss it), over the model's
+space up to its last sample (forward) or the image of the world cube ± UNBOUNDED_GEOMETRY_EXTENT
+(unbounded, `scene_box`), or the image of a `--box` (`warped_box`, the points outside the box
+itself at σ = 0). An unbounded scene's σ is taken per unit of its sample spacing s
+(`SceneModel.sample_density`), so that one iso-level is the same opacity a sample near the
+cameras and out in the room. The surface comes back in the world: vertices unwarped, normals
+turned by the warp's Jacobian (`unwarp_normals`), colours looking along the world's normals.
+Points: a ray's rendered depth is along its warped ray for a forward scene
+(`SceneModel.points_at`); an unbounded scene keeps those inside ± UNBOUNDED_GEOMETRY_EXTENT
+unless `--box` says otherwise (`default_points_box`).
+
 Grid: `resolution` points along the box's longest side, cubic cells (the shorter sides get
 fewer points), indexed [x, y, z].
 """
@@ -40,6 +53,9 @@ from export.format.conventions import from_data_frame, to_data_frame
 from export.format.errors import UserError, atomic_path
 from export.format.metadata import IMAGE_KIND
 from export.format.occupancy import OccupancyGrid
+from export.format.scene_model import (FORWARD, UNBOUNDED_GEOMETRY_EXTENT, SceneModel,
+                                       contract)
+from viewer.rays import get_rays
 
 Infer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 """infer(points [n, 3], directions [n, 3]) -> (rgb [n, 3] in [0, 1], sigma [n] raw density)."""
@@ -144,25 +160,76 @@ def require_scene(metadata: dict, source: str) -> None:
     if metadata.get("kind") == IMAGE_KIND:
         raise UserError(f"{source}: an image model has no scene box or density; --mesh and "
                         "--points need a scene model (kind nerf or fast)")
-    if (metadata.get("scene_model") or {}).get("kind", "object") != "object":
-        raise UserError(f"{source}: the {metadata['scene_model']['kind']} scene model's space "
-                        "is warped (NDC or contracted: a room out to infinity, not an object in "
-                        "a box); --mesh and --points take object models (train with --scene "
-                        "object)")
 
 
 def scene_box(metadata: dict, occupancy: OccupancyGrid | None = None,
               source: str = "model") -> Box:
-    """The `--box auto` box: the occupancy grid's box when the model has one, else the cube
-    scene_center ± scene_radius from the metadata."""
+    """The `--box auto` box, in the network's space (warped for a warped scene model): the
+    occupancy grid's box when the model has one, else the cube scene_center ± scene_radius
+    from the metadata; a forward scene's ends at its last sample (beyond it z' reaches 1, the
+    world's infinity), an unbounded scene's is the image of the world cube
+    ± UNBOUNDED_GEOMETRY_EXTENT (`export.format.scene_model`)."""
     require_scene(metadata, source)
+    scene_model = SceneModel.from_dict(metadata.get("scene_model"), source)
+    if scene_model.contracted:
+        half = float(contract([UNBOUNDED_GEOMETRY_EXTENT, 0.0, 0.0])[0])
+        return Box(np.full(3, -half), np.full(3, half))
     if occupancy is not None:
         center = occupancy.center.astype(np.float64)
         radius = np.broadcast_to(occupancy.radius.astype(np.float64), (3,))
+        lower, upper = center - radius, center + radius
+    elif scene_model.kind == FORWARD:  # scene_center/radius are the world's
+        lower, upper = _warped_views_box(metadata, scene_model)
     else:
         center = np.asarray(metadata["scene_center"], np.float64)
         radius = np.full(3, float(metadata["scene_radius"]))
-    return Box(center - radius, center + radius)
+        lower, upper = center - radius, center + radius
+    if scene_model.kind == FORWARD:  # z' = −1 + 2t along the warped rays (d'z = 2)
+        last = scene_model.sample_depths(int(metadata["n_samples"]), float(metadata["near"]),
+                                         float(metadata["far"]))[-1]
+        upper[2] = min(upper[2], -1.0 + 2.0 * float(last))
+    return Box(lower, upper)
+
+
+def _warped_views_box(metadata: dict, scene_model: SceneModel) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) [3] of a forward scene's training rays in NDC, from t = near to far: the
+    box its samples fill (as `train.scene_model.warped_box`, without its margin)."""
+    H, W = int(metadata["height"]), int(metadata["width"])
+    K = np.asarray(metadata["intrinsics"], np.float64)
+    ends = []
+    for pose in np.asarray(metadata["poses"], np.float64):
+        origins, directions = get_rays(H, W, K, pose)
+        o, d, _ = scene_model.warp_rays(origins.reshape(-1, 3), directions.reshape(-1, 3))
+        ends += [o + float(metadata["near"]) * d, o + float(metadata["far"]) * d]
+    ends = np.concatenate(ends).astype(np.float64)
+    return ends.min(axis=0), ends.max(axis=0)
+
+
+def warped_box(box: Box, scene_model: SceneModel, points_per_side: int = 33) -> Box:
+    """The box of the network's space that holds a model-frame `box` once warped: the bounds
+    of its warped surface, sampled points_per_side² a face (exact for forward's NDC, whose
+    extremes are corners; within a sample spacing for the contraction). A forward scene's
+    box is cut at the near plane first (nothing nearer is in the model)."""
+    lower, upper = box.lower.astype(np.float64), box.upper.astype(np.float64)
+    if scene_model.kind == FORWARD:
+        lower = lower.copy()
+        lower[2] = max(lower[2], scene_model.near_plane)
+        if not upper[2] > lower[2]:
+            raise UserError(f"--box {box}: wholly nearer than the forward scene's near plane "
+                            f"(z = {scene_model.near_plane:g} in the model's frame)")
+    u = np.linspace(0.0, 1.0, points_per_side)
+    a, b = np.meshgrid(u, u, indexing="ij")
+    faces = []
+    for axis in range(3):
+        others = [k for k in range(3) if k != axis]
+        for side in (lower[axis], upper[axis]):
+            face = np.empty(a.shape + (3,))
+            face[..., axis] = side
+            face[..., others[0]] = lower[others[0]] + a * (upper[others[0]] - lower[others[0]])
+            face[..., others[1]] = lower[others[1]] + b * (upper[others[1]] - lower[others[1]])
+            faces.append(face.reshape(-1, 3))
+    warped = scene_model.warp_points(np.concatenate(faces))
+    return Box(warped.min(axis=0), warped.max(axis=0))
 
 
 def default_min_component(resolution: int) -> int:
@@ -345,31 +412,104 @@ def vertex_colors(infer: Infer, vertices: np.ndarray, normals: np.ndarray,
 
 
 def extract_mesh(infer: Infer, grid: SigmaGrid, threshold: float, min_component: int = 1,
-                 chunk: int = 1 << 16) -> tuple[Mesh, int]:
-    """`extract_surface` + `vertex_colors`: (the coloured mesh, blobs dropped)."""
+                 chunk: int = 1 << 16, scene_model: SceneModel = SceneModel()
+                 ) -> tuple[Mesh, int]:
+    """`extract_surface` + `vertex_colors`: (the coloured mesh, blobs dropped). A warped scene
+    model's grid lies in the network's space: the mesh comes back in the world (vertices
+    unwarped, normals turned by the warp's Jacobian, `unwarp_normals`), each vertex coloured
+    by the network at its warped point looking along the world's inward normal."""
     vertices, faces, normals, dropped = extract_surface(grid, threshold, min_component)
-    return Mesh(vertices, faces, normals, vertex_colors(infer, vertices, normals, chunk)), dropped
+    if not scene_model.warped:
+        return Mesh(vertices, faces, normals, vertex_colors(infer, vertices, normals, chunk)), \
+            dropped
+    world = scene_model.unwarp_points(within_warped_space(scene_model, vertices))
+    world_normals = unwarp_normals(scene_model, world, normals)
+    colors = vertex_colors(infer, vertices, world_normals, chunk)
+    return Mesh(world.astype(np.float32), faces, world_normals, colors), dropped
+
+
+WARPED_SPACE_EDGE = 1e-6
+"""How far inside the end of the warped space (an unbounded scene's ‖y‖∞ = 2, a forward
+scene's z' = 1: the world's infinity) `within_warped_space` keeps a vertex."""
+
+
+def in_warped_space(scene_model: SceneModel, points) -> np.ndarray:
+    """[...] bool: warped points [..., 3] that are the image of a world point (an unbounded
+    scene's ‖y‖∞ < 2, a forward scene's z' < 1; every point of an object's)."""
+    points = np.asarray(points, np.float64)
+    if scene_model.contracted:
+        return np.max(np.abs(points), axis=-1) < 2.0
+    if scene_model.kind == FORWARD:
+        return points[..., 2] < 1.0
+    return np.ones(points.shape[:-1], bool)
+
+
+def within_warped_space(scene_model: SceneModel, points) -> np.ndarray:
+    """Warped points [V, 3] moved just inside the end of the warped space where they lie at or
+    beyond it (a vertex marching cubes put between the last point with σ and the first
+    beyond the end, whose σ is 0), so that every one has a world point (float64)."""
+    points = np.array(points, np.float64)
+    edge = 2.0 * (1.0 - WARPED_SPACE_EDGE)
+    if scene_model.contracted:
+        r = np.max(np.abs(points), axis=-1, keepdims=True)
+        points *= np.minimum(1.0, edge / np.maximum(r, 1e-300))
+    elif scene_model.kind == FORWARD:
+        points[:, 2] = np.minimum(points[:, 2], 1.0 - WARPED_SPACE_EDGE)
+    return points
+
+
+def unwarp_normals(scene_model: SceneModel, world_points, normals) -> np.ndarray:
+    """[V, 3] float32 unit normals in the world of a surface whose normals in the warped
+    space are `normals` [V, 3], at its world points [V, 3]: a normal is a covector, so it
+    turns by Jᵀ, J = ∂warp/∂world at the point (central differences, float64)."""
+    p = np.asarray(world_points, np.float64)
+    n = np.asarray(normals, np.float64)
+    h = 1e-6 * (1.0 + np.max(np.abs(p), axis=1, keepdims=True))
+    turned = np.zeros_like(p)
+    for axis in range(3):
+        step = np.zeros_like(p)
+        step[:, axis] = h[:, 0]
+        column = (scene_model.warp_points(p + step) - scene_model.warp_points(p - step)) / (2 * h)
+        turned[:, axis] = np.einsum("vi,vi->v", column, n)  # (Jᵀ n)_axis = Σᵢ J_i,axis nᵢ
+    length = np.linalg.norm(turned, axis=1, keepdims=True)
+    return (turned / np.maximum(length, 1e-300)).astype(np.float32)
 
 
 # --- point cloud -----------------------------------------------------------------------------
 
-def depth_points(origins, directions, depth, opacity, rgb, min_opacity: float = POINT_MIN_OPACITY
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def depth_points(origins, directions, depth, opacity, rgb, min_opacity: float = POINT_MIN_OPACITY,
+                 scene_model: SceneModel = SceneModel()) -> tuple[np.ndarray, np.ndarray]:
     """Points where rendered rays stop, with their colour.
 
-    origins, directions: [n, 3] rays (directions not normalised: depth is along them);
+    origins, directions: [n, 3] world rays (directions not normalised: depth is along them);
     depth: [n] Σ wᵢtᵢ, opacity: [n] Σ wᵢ, rgb: [n, 3] Σ wᵢcᵢ (the compositor's outputs).
-    Rays with opacity > min_opacity give o + (depth/opacity)·d, the expected depth of what the
-    ray hit, coloured rgb/opacity. Returns points [m, 3] and colors [m, 3] float32.
+    Rays with opacity > min_opacity give the world point at depth/opacity, the expected depth
+    of what the ray hit (o + t·d; a forward scene's t is along its warped ray,
+    `SceneModel.points_at`), coloured rgb/opacity. Returns points [m, 3] and colors [m, 3]
+    float32.
     """
     opacity = np.asarray(opacity, np.float32).reshape(-1)
     hit = opacity > min_opacity
     alpha = opacity[hit][:, None]
-    t = np.asarray(depth, np.float32).reshape(-1)[hit][:, None] / alpha
-    points = (np.asarray(origins, np.float32).reshape(-1, 3)[hit]
-              + t * np.asarray(directions, np.float32).reshape(-1, 3)[hit])
+    t = np.asarray(depth, np.float32).reshape(-1)[hit] / alpha[:, 0]
+    points = scene_model.points_at(np.asarray(origins, np.float32).reshape(-1, 3)[hit],
+                                   np.asarray(directions, np.float32).reshape(-1, 3)[hit], t)
     colors = np.clip(np.asarray(rgb, np.float32).reshape(-1, 3)[hit] / alpha, 0.0, 1.0)
     return points.astype(np.float32), colors.astype(np.float32)
+
+
+def inside_box(points, box: Box) -> np.ndarray:
+    """[n] bool: points [n, 3] within `box` (its faces included)."""
+    points = np.asarray(points, np.float64)
+    return ((points >= box.lower) & (points <= box.upper)).all(axis=-1)
+
+
+def default_points_box(metadata: dict) -> Box | None:
+    """The model-frame box `--points` keeps without --box: an unbounded scene's world cube
+    ± UNBOUNDED_GEOMETRY_EXTENT about its centre; None (every point) otherwise."""
+    if not SceneModel.from_dict(metadata.get("scene_model")).contracted:
+        return None
+    return Box(np.full(3, -UNBOUNDED_GEOMETRY_EXTENT), np.full(3, UNBOUNDED_GEOMETRY_EXTENT))
 
 
 # --- files -----------------------------------------------------------------------------------

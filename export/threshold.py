@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from export.format.errors import UserError
+from export.format.scene_model import SceneModel, from_sample_space, to_sample_space
 from export.mesh import SigmaGrid
 
 SURFACE_OPACITY = 0.5
@@ -27,8 +28,11 @@ and the σ at which one sample step is this opaque (`default_threshold`)."""
 
 def default_threshold(metadata: dict) -> float:
     """σ = −ln(1 − SURFACE_OPACITY)/δ, δ = (far − near)/n_samples: the density at which one of
-    the model's own sample steps is half opaque (module docstring)."""
-    step = (float(metadata["far"]) - float(metadata["near"])) / int(metadata["n_samples"])
+    the model's own sample steps is half opaque (module docstring; an unbounded scene's δ is
+    its spacing in s, as the grid's σ per unit of s is, `SceneModel.sample_density`)."""
+    scene_model = SceneModel.from_dict(metadata.get("scene_model"))
+    step = scene_model.sample_spacing(int(metadata["n_samples"]), float(metadata["near"]),
+                                      float(metadata["far"]))
     return -math.log1p(-SURFACE_OPACITY) / step
 
 
@@ -52,22 +56,30 @@ class Calibration:
 
 
 def ray_max_sigma(grid: SigmaGrid, origins: np.ndarray, directions: np.ndarray, near: float,
-                  far: float) -> np.ndarray:
+                  far: float, scene_model: SceneModel = SceneModel()) -> np.ndarray:
     """[n] the largest σ of the grid (nearest grid point) along each ray's segment near..far,
     sampled every half grid spacing: the ray meets the surface {σ > t} iff this exceeds t
-    (up to the sampling). origins, directions: [n, 3] (directions not normalised: t is along
-    them, as near/far are)."""
-    origins = np.asarray(origins, np.float64).reshape(-1, 3)
-    directions = np.asarray(directions, np.float64).reshape(-1, 3)
+    (up to the sampling). origins, directions: [n, 3] world rays (directions not normalised:
+    t is along them, as near/far are). A warped scene model's grid lies in the network's
+    space: a forward scene's rays are warped first (straight lines there), an unbounded
+    scene's points are placed uniformly in s and contracted (curves there)."""
+    origins, directions, _ = scene_model.warp_rays(np.reshape(origins, (-1, 3)),
+                                                   np.reshape(directions, (-1, 3)))
+    origins, directions = origins.astype(np.float64), directions.astype(np.float64)
     length = np.linalg.norm(directions, axis=1).max()
-    steps = max(2, int(math.ceil((far - near) * length / (0.5 * grid.spacing))) + 1)
-    ts = np.linspace(near, far, steps)
+    if scene_model.contracted:
+        s_near, s_far = to_sample_space(near), to_sample_space(far)
+        steps = max(2, int(math.ceil((s_far - s_near) * length / (0.5 * grid.spacing))) + 1)
+        ts = from_sample_space(np.linspace(s_near, s_far, steps))
+    else:
+        steps = max(2, int(math.ceil((far - near) * length / (0.5 * grid.spacing))) + 1)
+        ts = np.linspace(near, far, steps)
     shape = np.array(grid.shape)
     best = np.zeros(len(origins), np.float32)
     for first in range(0, len(origins), 4096):  # bounded memory: 4096 rays × steps points
         o, d = origins[first:first + 4096], directions[first:first + 4096]
-        index = np.rint((o[:, None, :] + ts[None, :, None] * d[:, None, :] - grid.origin)
-                        / grid.spacing).astype(np.int64)
+        points = scene_model.warp_samples(o[:, None, :] + ts[None, :, None] * d[:, None, :])
+        index = np.rint((points - grid.origin) / grid.spacing).astype(np.int64)
         inside = ((index >= 0) & (index < shape)).all(axis=-1)
         index = np.clip(index, 0, shape - 1)
         values = np.where(inside, grid.sigma[index[..., 0], index[..., 1], index[..., 2]], 0.0)

@@ -80,6 +80,11 @@ UNBOUNDED_FAR = 1000.0
 UNBOUNDED_DEPTH_SHOWN = 4.0
 """The depth shown white in an unbounded scene's depth views: twice the farthest camera's
 distance from the centre (a room around the cameras is within it)."""
+UNBOUNDED_GEOMETRY_EXTENT = UNBOUNDED_DEPTH_SHOWN
+"""Geometry out of an unbounded scene (`nerf-export --mesh/--points`) keeps the world cube of
+this half side about the centre by default: the room around the cameras. Beyond it lie the
+sky's and the far background's surfaces, as far out as the samples reach (~100× the cameras'
+distance) and as coarse as the contraction's last quarter makes them."""
 UNBOUNDED_CENTER = (0.0, 0.0, 0.0)
 UNBOUNDED_RADIUS = 2.0
 """The contracted space is the cube of this half side about the origin: the grids' box."""
@@ -248,6 +253,27 @@ class SceneModel:
         z = points[..., 2]
         return np.stack((ax * points[..., 0] / z, ay * points[..., 1] / z,
                          1.0 - 2.0 * self.near_plane / z), axis=-1)
+
+    def points_at(self, origins, directions, t) -> np.ndarray:
+        """World points [n, 3] (float64) at depth t [n] of the world rays origins, directions
+        [n, 3] (not normalised), t as the samples and the compositor's depth count it: along
+        the warped ray for a forward scene (NDC, in [0, 1)), along the world ray otherwise."""
+        t = np.asarray(t, np.float64).reshape(-1, 1)
+        if self.kind != FORWARD:
+            return (np.asarray(origins, np.float64).reshape(-1, 3)
+                    + t * np.asarray(directions, np.float64).reshape(-1, 3))
+        o, d, _ = self.warp_rays(np.reshape(origins, (-1, 3)), np.reshape(directions, (-1, 3)))
+        return self.unwarp_points(o.astype(np.float64) + t * d.astype(np.float64))
+
+    def sample_density(self, points, sigma) -> np.ndarray:
+        """σ [...] at warped points [..., 3] -> σ per unit of the samples' spacing (float32):
+        σ · `step_scale` for an unbounded scene (so one iso-level means the same opacity a
+        sample step near the cameras and out in the room), σ itself otherwise (a forward
+        scene's σ is already per NDC depth)."""
+        sigma = np.asarray(sigma, np.float32)
+        if not self.contracted:
+            return sigma
+        return (sigma * step_scale(points)).astype(np.float32)
 
     def unwarp_points(self, points) -> np.ndarray:
         """The inverse of `warp_points`: warped points [..., 3] (forward: z' < 1) -> world."""
