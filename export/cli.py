@@ -118,6 +118,17 @@ def _add_geometry_arguments(parser: OneLineArgumentParser) -> None:
                                "the threshold (default: "
                                f"{mesh.DEFAULT_MIN_COMPONENT_AT_256} at resolution 256, the same "
                                "volume at other resolutions; 0 keeps everything)")
+    geometry.add_argument("--keep-unseen", action="store_true",
+                          help="a forward or unbounded model (a capture): keep the faces no "
+                               "training view sees. By default a face goes when every training "
+                               "view (its rays at ≤ "
+                               f"{mesh.CARVE_WIDTH} px through the σ grid) shows its vertices "
+                               f"behind where it is {100 * mesh.SEEN_OPACITY:g} %% opaque, or "
+                               "not at all (fog behind a wall, "
+                               "beyond the room, a surface's back); and the auto threshold is "
+                               "the σ the most of those rays meet first where they turn opaque "
+                               "(every pixel of a capture is opaque: its silhouettes say "
+                               "nothing)")
     geometry.add_argument("--points", type=Path, metavar="OUT.ply",
                           help="write a coloured point cloud (binary PLY): the expected depth "
                                "of every training view (metadata poses and intrinsics) where "
@@ -253,14 +264,29 @@ def _write_mesh(args, model, source: str) -> None:
     print(f"σ on {'×'.join(map(str, grid.shape))} points over box {box}{space}: "
           f"{grid.evaluated:,} evaluated{skipped} in {seconds:.1f} s, σ from "
           f"{grid.sigma.min():.3g} to {grid.sigma.max():.3g}")
+    views = depth_views(model.metadata, grid) if scene_model.warped else []
     sigma, auto = args.threshold, ""
-    if sigma is None:
+    if sigma is None and views:
+        calibration = calibrate_on_depth_views(model.metadata, grid, views)
+        sigma = calibration.threshold
+        auto = (f" (auto: {100 * calibration.agreement:.1f} % of the training views' rays meet "
+                f"it first within {threshold.DEPTH_TOLERANCE_CELLS:g} grid spacings of where "
+                "they turn opaque)")
+    elif sigma is None:
         calibration = calibrate_on_training_views(model, grid)
         sigma = calibration.threshold
         auto = (f" (auto: its surface covers the model's own silhouettes of "
                 f"{threshold.CALIBRATION_VIEWS} training views with IoU {calibration.iou:.3f})")
     result, dropped = mesh.extract_mesh(infer, grid, sigma, min_component, args.chunk,
                                         scene_model)
+    if views and not args.keep_unseen:
+        faces = len(result.faces)
+        seen = mesh.seen_by_views(scene_model.warp_points(result.vertices), scene_model, views,
+                                  grid.spacing)
+        result, unseen = mesh.drop_unseen_faces(result, seen)
+        print(f"{unseen:,} of {faces:,} faces that none of the {len(views)} training views "
+              "sees (behind the surfaces they show, or outside them) dropped (--keep-unseen "
+              "keeps them)")
     mesh.write_mesh(args.mesh, mesh.in_data_frame(result, frame))
     size_mb = args.mesh.stat().st_size / 1e6
     print(f"threshold σ = {sigma:.4g}{auto}: {len(result.vertices):,} vertices, "
@@ -271,6 +297,52 @@ def _write_mesh(args, model, source: str) -> None:
 def _threshold(text: str) -> float | None:
     """argparse type for --threshold: "auto" (None: calibrated) or a positive σ."""
     return None if text.strip().lower() == "auto" else positive_float(text)
+
+
+def depth_views(metadata: dict, grid: mesh.SigmaGrid) -> list[mesh.DepthView]:
+    """Every training view of a warped scene model at most mesh.CARVE_WIDTH wide, each pixel's
+    depth where its ray turns opaque in the σ grid (`threshold.grid_surface_depths`): what
+    `mesh.seen_by_views` and `calibrate_on_depth_views` look through."""
+    H, W = int(metadata["height"]), int(metadata["width"])
+    w = min(W, mesh.CARVE_WIDTH)
+    h = max(1, round(H * w / W))
+    K = view_intrinsics(np.asarray(metadata["intrinsics"], np.float64), (H, W), (h, w))
+    scene_model = SceneModel.from_dict(metadata.get("scene_model"))
+    views = []
+    for pose in progress_bar(metadata["poses"], desc="depth views", unit="view", disable=None):
+        origins, directions = get_rays(h, w, K, pose)
+        depth, seen_until = threshold.grid_surface_depths(
+            grid, origins, directions, float(metadata["near"]), float(metadata["far"]),
+            scene_model, (threshold.SURFACE_OPACITY, mesh.SEEN_OPACITY))
+        views.append(mesh.DepthView(np.asarray(pose, np.float64), K, depth.reshape(h, w),
+                                    seen_until.reshape(h, w)))
+    return views
+
+
+def calibrate_on_depth_views(metadata: dict, grid: mesh.SigmaGrid,
+                             views: list[mesh.DepthView]) -> threshold.DepthCalibration:
+    """`threshold.calibrate_on_depth` on at most DEPTH_CALIBRATION_RAYS of the views' rays
+    that turn opaque, drawn at random (seed 0)."""
+    origins, directions, depths = [], [], []
+    for view in views:
+        h, w = view.depth.shape
+        o, d = get_rays(h, w, view.K, view.pose)
+        opaque = np.isfinite(view.depth).reshape(-1)
+        origins.append(o.reshape(-1, 3)[opaque])
+        directions.append(d.reshape(-1, 3)[opaque])
+        depths.append(view.depth.reshape(-1)[opaque])
+    origins, directions, depths = (np.concatenate(a) for a in (origins, directions, depths))
+    if len(depths) == 0:
+        raise UserError(f"--threshold auto: no ray of the model's {len(views)} training views "
+                        f"turns {100 * threshold.SURFACE_OPACITY:g} % opaque in its σ grid: "
+                        "nothing to calibrate against; give --threshold SIGMA")
+    if len(depths) > threshold.DEPTH_CALIBRATION_RAYS:
+        pick = np.random.default_rng(0).choice(len(depths), threshold.DEPTH_CALIBRATION_RAYS,
+                                               replace=False)
+        origins, directions, depths = origins[pick], directions[pick], depths[pick]
+    return threshold.calibrate_on_depth(grid, origins, directions, depths,
+                                        float(metadata["near"]), float(metadata["far"]),
+                                        SceneModel.from_dict(metadata.get("scene_model")))
 
 
 def calibrate_on_training_views(model, grid: mesh.SigmaGrid) -> threshold.Calibration:

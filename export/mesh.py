@@ -54,7 +54,7 @@ from export.format.errors import UserError, atomic_path
 from export.format.metadata import IMAGE_KIND
 from export.format.occupancy import OccupancyGrid
 from export.format.scene_model import (FORWARD, UNBOUNDED_GEOMETRY_EXTENT, SceneModel,
-                                       contract)
+                                       contract, to_sample_space)
 from viewer.rays import get_rays
 
 Infer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -303,6 +303,85 @@ def evaluate_sigma(infer: Infer, box: Box, resolution: int = DEFAULT_RESOLUTION,
         else:
             slab[mask] = values
     return SigmaGrid(sigma, np.array([a[0] for a in axes], np.float64), spacing, done)
+
+
+# --- what the training views see (warped scene models) --------------------------------------
+
+SEEN_OPACITY = 0.8
+"""`seen_by_views`: a view sees along a pixel's ray until its opacity reaches this (the light
+left, a fifth, is what a photo can still show behind fog) ..."""
+CARVE_CELLS = 3.0
+"""... and this many grid spacings beyond."""
+CARVE_WIDTH = 128
+"""The training views `seen_by_views` looks through are this many rays wide at most."""
+
+
+@dataclass
+class DepthView:
+    """A training view's depths: pose [4, 4] camera-to-world (model frame, OpenCV axes), K
+    [3, 3] at its h × w; depth [h, w] where each pixel's ray turns opaque (SURFACE_OPACITY,
+    t as the samples count it; `threshold.grid_surface_depths`), seen_until [h, w] where its
+    opacity reaches SEEN_OPACITY; +inf where it never does."""
+
+    pose: np.ndarray
+    K: np.ndarray
+    depth: np.ndarray
+    seen_until: np.ndarray
+
+
+def seen_by_views(points, scene_model: SceneModel, views: list[DepthView], spacing: float,
+                  chunk: int = 1 << 20) -> np.ndarray:
+    """[n] bool: warped points [n, 3] (the network's space) that some training view sees.
+
+    A capture's field is free behind its surfaces and outside the cameras' frusta, where no
+    photo constrains it: fog there is not what the capture shows, but marching cubes meshes
+    it (the room behind fern's wall, the space beyond a room's), and a surface's own back is
+    no photo's either. A point is seen when the ray of some view's pixel it projects to
+    reaches SEEN_OPACITY no more than CARVE_CELLS grid spacings (`spacing`) before it (in the
+    sample space: NDC depth t, an unbounded scene's s). Warped scene models only: an
+    object's σ grid already lies within its visual hull."""
+    if not scene_model.warped:
+        raise ValueError("seen_by_views is for warped scene models (forward, unbounded)")
+    forward = scene_model.kind == FORWARD
+    tolerance = CARVE_CELLS * spacing * (0.5 if forward else 1.0)  # z' = −1 + 2t
+    lenient = []
+    for view in views:
+        depth = np.asarray(view.seen_until, np.float64)
+        lenient.append(to_sample_space(depth) if scene_model.contracted else depth)
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    seen = np.zeros(len(points), bool)
+    for first in range(0, len(points), chunk):
+        warped = points[first:first + chunk]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            world = scene_model.unwarp_points(within_warped_space(scene_model, warped))
+        part = seen[first:first + chunk]  # a view: writes land in seen
+        for view, depth in zip(views, lenient):
+            pose, K = np.asarray(view.pose, np.float64), np.asarray(view.K, np.float64)
+            camera = (world - pose[:3, 3]) @ pose[:3, :3]  # Rᵀ(p − c), row by row
+            z = camera[:, 2]
+            front = z > 1e-9
+            z_safe = np.where(front, z, 1.0)
+            u = np.rint(K[0, 0] * camera[:, 0] / z_safe + K[0, 2])
+            v = np.rint(K[1, 1] * camera[:, 1] / z_safe + K[1, 2])
+            h, w = depth.shape
+            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            t = 0.5 * (warped[:, 2] + 1.0) if forward else z  # along the pixel's ray
+            q = to_sample_space(t) if scene_model.contracted else t
+            rows, cols = v[inside].astype(np.int64), u[inside].astype(np.int64)
+            part[inside] |= q[inside] <= depth[rows, cols] + tolerance
+    return seen
+
+
+def drop_unseen_faces(result: "Mesh", seen: np.ndarray) -> tuple["Mesh", int]:
+    """(`result` without the faces none of whose vertices is `seen` [V] bool, and without the
+    vertices no face keeps; how many faces went)."""
+    keep = seen[result.faces].any(axis=1)
+    faces = result.faces[keep]
+    used = np.zeros(len(result.vertices), bool)
+    used[faces.reshape(-1)] = True
+    renumber = np.cumsum(used) - 1
+    return Mesh(result.vertices[used], renumber[faces].astype(np.int32), result.normals[used],
+                result.colors[used]), int((~keep).sum())
 
 
 # --- surface ---------------------------------------------------------------------------------

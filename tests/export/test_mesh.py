@@ -542,7 +542,8 @@ def warped_config(kind: str) -> dict:
         near, far, n_samples = 0.05, 1000.0, 128
     size = 2 * SIZE if kind == "unbounded" else SIZE
     return {**render_config(), "near": near, "far": far, "n_samples": n_samples,
-            "height": size, "width": size, "intrinsics": K.tolist(), "poses": [p.tolist() for p in poses],
+            "height": size, "width": size, "intrinsics": K.tolist(),
+            "poses": [p.tolist() for p in poses],
             "scene_model": scene, "data_from_world": WARPED_FRAME.tolist()}
 
 
@@ -724,10 +725,16 @@ def check_far_ball(result):
     assert (on_ball | on_cut).all() and on_ball.mean() > 0.5
 
 
-def test_auto_threshold_of_an_unbounded_scene_follows_its_curved_rays(tmp_path, opengl, capsys):
+def auto_agreement(printed: str) -> float:
+    """The share of rays `--threshold auto` printed for a capture (a warped scene model)."""
+    return float(printed.split("(auto: ")[1].split(" %")[0]) / 100
+
+
+def test_auto_threshold_of_an_unbounded_scene_follows_its_curved_rays(tmp_path, capsys):
     # three views from near the centre of the far ball alone (40° wide from there): straight
     # rays through the contracted grid would pass x = 4 … 40 in the world, never the ball's
-    # x' = 1.75 … 2 in the grid
+    # x' = 1.75 … 2 in the grid; the rays that turn opaque are the ball's, and meet it first
+    # where they do
     config = warped_config("unbounded")
     target = uncontract(FAR_BALL)
     config["poses"] = [look_at(eye, target, up=(0.0, 0.0, 1.0)).tolist()
@@ -737,7 +744,7 @@ def test_auto_threshold_of_an_unbounded_scene_follows_its_curved_rays(tmp_path, 
     capsys.readouterr()
     result = warped_mesh(path, tmp_path, f"--box={FAR_BOX}", resolution=128)
     printed = capsys.readouterr().out
-    assert float(printed.split("with IoU ")[1].split(")")[0]) > 0.9, printed
+    assert auto_agreement(printed) > 0.9, printed
     check_far_ball(result)
 
 
@@ -747,3 +754,74 @@ def test_a_forward_box_nearer_than_the_near_plane_is_one_line(warped, tmp_path, 
                       "--box=-1,-1,1,1,1,4")
     assert "wholly nearer than the forward scene's near plane" in line
     assert list(tmp_path.iterdir()) == []
+
+
+def line_grid(profiles: list[np.ndarray]) -> mesh.SigmaGrid:
+    """A σ grid whose row y = i holds profiles[i] along x (z: 2 equal planes), spacing 0.01
+    from the origin: rays along +x at y = i · 0.01 read it."""
+    sigma = np.stack([np.stack([p, p], axis=-1) for p in profiles], axis=1).astype(np.float32)
+    return mesh.SigmaGrid(sigma, np.zeros(3), 0.01, sigma.size)
+
+
+def test_grid_surface_depth_is_where_a_ray_turns_half_opaque():
+    x = np.arange(101) * 0.01
+    # σ = 10 from x = 0.5: optical depth ln 2 (opacity ½) after ln 2 / 10 = 0.0693 more
+    # (within a grid spacing: the nearest grid point's σ, read every half spacing, each
+    # step's own σ·δ counted); σ = 0.5 everywhere never gets there by x = 1
+    grid = line_grid([np.where(x >= 0.5, 10.0, 0.0), np.full(101, 0.5)])
+    origins = np.array([[0.0, 0.0, 0.0], [0.0, 0.01, 0.0]])
+    directions = np.array([[1.0, 0.0, 0.0]] * 2)
+    depths, = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0)
+    assert depths[0] == pytest.approx(0.5 + math.log(2) / 10, abs=0.0101)
+    assert depths[1] == np.inf
+    # where 80 % opaque (mesh.SEEN_OPACITY: what a view still sees through): ln 5 / 10 after
+    half, most = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0,
+                                               opacities=(0.5, 0.8))
+    np.testing.assert_array_equal(half, depths)
+    assert most[0] == pytest.approx(0.5 + math.log(5) / 10, abs=0.0101) and most[1] == np.inf
+
+
+def test_depth_calibration_meshes_surfaces_not_the_fog_a_silhouette_would():
+    """Rays A: a thin fog (σ 3 over 0.2: not opaque) before a sharp surface (1000 from 0.6);
+    rays B: a faint, thick surface (σ 2 from 0.3, opaque by 0.65). Every ray turns opaque, so
+    silhouettes ask for a level below 2, which stops rays A in the fog; the depth criterion
+    takes a level between 3 and 1000: rays A meet it at their surface (B pass: fewer)."""
+    x = np.arange(101) * 0.01
+    a = np.where((x >= 0.2) & (x < 0.4), 3.0, 0.0) + np.where(x >= 0.6, 1000.0, 0.0)
+    b = np.where(x >= 0.3, 2.0, 0.0)
+    grid = line_grid([a] * 6 + [b] * 4)
+    origins = np.column_stack((np.zeros(10), 0.01 * np.arange(10), np.zeros(10)))
+    directions = np.tile([1.0, 0.0, 0.0], (10, 1))
+    depths, = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0)
+    assert np.isfinite(depths).all()
+    by_depth = threshold.calibrate_on_depth(grid, origins, directions, depths, 0.0, 1.0)
+    assert 3.0 < by_depth.threshold < 1000.0 and by_depth.agreement == pytest.approx(0.6)
+    maxima = threshold.ray_max_sigma(grid, origins, directions, 0.0, 1.0)
+    by_silhouette = threshold.calibrate_threshold(maxima, np.ones(10, bool))
+    assert by_silhouette.threshold < 2.0  # below the fog's 3: rays A's surface is the fog
+
+
+HIDDEN_NDC, HIDDEN_NDC_RADIUS = np.array([0.0, 0.0, 0.85]), 0.08
+"""A ball behind the forward scene's ball in every view (NDC_BALL covers x', y' ±0.4 up to
+z' 0.7; these cameras' rays run along z')."""
+
+
+def test_faces_no_training_view_sees_are_dropped_unless_kept(tmp_path, capsys):
+    """The hidden ball and the front ball's back (no camera sees either) go; the front ball's
+    face stays, open, with no cut surface inside it."""
+    metadata = build_metadata("nerf", {}, warped_config("forward"), {}, opset=17)
+    path = save_model(sphere_graph([NDC_BALL, HIDDEN_NDC], [NDC_BALL_RADIUS, HIDDEN_NDC_RADIUS]),
+                      metadata, tmp_path / "hidden.onnx")
+    ndc = SceneModel.from_dict(metadata["scene_model"])
+    capsys.readouterr()
+    carved = ndc.warp_points(warped_mesh(path, tmp_path, "--threshold", SIGMA_INSIDE / 2)["xyz"])
+    assert "faces that none of the 3 training views sees" in capsys.readouterr().out
+    assert distance_to(carved, HIDDEN_NDC).min() > HIDDEN_NDC_RADIUS + 0.05
+    assert np.abs(distance_to(carved, NDC_BALL) - NDC_BALL_RADIUS).max() <= 2.2 / 47
+    # the front half stays (the cameras look down +z'), the back goes but for a band by the
+    # silhouette's edge, where the back lies within CARVE_CELLS of the front (polar angle ≳ 74°)
+    assert np.mean(carved[:, 2] > NDC_BALL[2]) < 0.3
+    kept = ndc.warp_points(warped_mesh(path, tmp_path, "--threshold", SIGMA_INSIDE / 2,
+                                       "--keep-unseen")["xyz"])
+    assert distance_to(kept, HIDDEN_NDC).min() < HIDDEN_NDC_RADIUS + 2.2 / 47
+    assert np.mean(kept[:, 2] > NDC_BALL[2]) > 0.4

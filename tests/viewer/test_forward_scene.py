@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from export.format.occupancy import OccupancyGrid
 from export.format.runtime import open_model
 from export.format.scene_model import forward_normalisation, forward_scene_model
 from export.onnx_export import export_checkpoint
@@ -169,14 +170,35 @@ def exported_scores_agree(run: Path, data: Path, tmp_path: Path, capsys, eval_ar
     assert mean and float(mean.group(1)) == pytest.approx(scores["onnx"]["psnr"], abs=0.01)
 
 
-def test_meshes_of_a_warped_scene_are_refused_in_one_line(forward_model, tmp_path, capsys,
-                                                          battery):
-    from export import cli as export_cli
+def test_a_mesh_of_the_exported_forward_field_lies_in_its_ndc_box(forward_model, tmp_path,
+                                                                   capsys, battery):
+    """`nerf-export --mesh` of the real exported graph of a forward field (it was refused):
+    its vertices come back in the world, in front of the near plane, and warp into the box
+    the field fills. This random field turns no ray half opaque: the auto threshold has
+    nothing to calibrate against and says so in one line."""
+    import plyfile
 
+    from export import cli as export_cli
+    from export import mesh
+
+    model = open_model(forward_model["onnx"])
+    scene_model = forward_model["scene_model"]
+    out = tmp_path / "m.ply"
     battery.refused(capsys, lambda: export_cli.main([str(forward_model["onnx"]), "--mesh",
-                                                     str(tmp_path / "m.ply")]),
-                    "forward", "--scene object")
-    assert not (tmp_path / "m.ply").exists()
+                                                     str(out)]),
+                    "--threshold auto: no ray of the model's 4 training views turns 50 % opaque")
+    assert not out.exists()
+    box = mesh.scene_box(model.metadata, OccupancyGrid.from_metadata(model.metadata))
+    sigma = mesh.evaluate_sigma(model.run, box, 24).sigma
+    level = f"{np.quantile(sigma[sigma > 0], 0.5):.6g}"  # a level inside the σ range
+    assert export_cli.main([str(forward_model["onnx"]), "--mesh", str(out), "--resolution",
+                            "24", "--threshold", level, "--keep-unseen"]) == 0
+    vertex = plyfile.PlyData.read(str(out))["vertex"]
+    world = np.stack([vertex[k] for k in "xyz"], axis=1).astype(np.float64)
+    assert len(world) > 100 and world[:, 2].min() >= scene_model.near_plane - 1e-6
+    warped = scene_model.warp_points(world)
+    spacing = float((box.upper - box.lower).max()) / 23
+    assert (warped >= box.lower - spacing).all() and (warped <= box.upper + spacing).all()
 
 
 def test_the_window_orbit_of_a_forward_model_pivots_at_the_focus_and_stays_near(forward_model):
