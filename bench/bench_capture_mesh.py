@@ -2,7 +2,6 @@
 lies from the true surfaces, by the rule that picks its threshold and drops what no view sees.
 
     python bench/bench_capture_mesh.py RUN/model.onnx                 # a model of the room
-    python bench/bench_capture_mesh.py RUN/model.onnx --seen 0.5,0.8,0.95
 
 The model must have been trained on the rendered room of `train/room.py` (`room_transforms`,
 e.g. `bench/bench_unbounded.py`'s capture): its walls, floor, ceiling and pillar are known, and
@@ -12,10 +11,11 @@ the transforms.json's frame, where the mesh is written, is the room's (metres). 
 - `silhouette`: the threshold objects get (`calibrate_on_training_views`, the silhouettes of
   12 training views), faces kept: what `--mesh` did for a capture before depth calibration;
 - `depth, --keep-unseen`: the depth-calibrated threshold, every face;
-- `depth, seen at O`: the default, faces kept where a training view sees them, the view seeing
-  along a ray until it is O opaque (`export.mesh.SEEN_OPACITY`, set per row).
+- `depth, seen faces` (the default): the faces some training view sees kept
+  (`export.warped.seen_by_views`);
+- `points`: `nerf-export --points`, the expected depth of every training view's opaque rays.
 
-Columns: vertices, and the distance from each vertex to the nearest true surface (the room's
+Columns: vertices (points), and the distance from each to the nearest true surface (the room's
 box from inside, the pillar's from outside): median, 90th percentile, share within 5 / 10 /
 25 cm. Prints the machine and the table.
 """
@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import plyfile  # noqa: E402
 
 from bench.common import machine, show_defaults, table  # noqa: E402
-from export import cli, mesh  # noqa: E402
+from export import cli, mesh, warped  # noqa: E402
 from export.format.occupancy import OccupancyGrid  # noqa: E402
 from export.format.runtime import open_model  # noqa: E402
 from export.format.scene_model import SceneModel  # noqa: E402
@@ -66,7 +66,7 @@ def silhouette_threshold(model_path: Path, resolution: int) -> float:
     def infer(points, directions):
         rgb, sigma = model.run(points, directions)
         sigma = scene_model.sample_density(points, np.reshape(sigma, -1))
-        return rgb, np.where(mesh.in_warped_space(scene_model, points), sigma, 0.0)
+        return rgb, np.where(warped.in_warped_space(scene_model, points), sigma, 0.0)
 
     grid = mesh.evaluate_sigma(infer, mesh.scene_box(model.metadata, occupancy), resolution,
                                occupancy)
@@ -77,30 +77,27 @@ def main(argv: list[str] | None = None) -> int:
     parser = show_defaults(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("model", type=Path, help="model.onnx of the room (unbounded or forward)")
     parser.add_argument("--resolution", type=int, default=mesh.DEFAULT_RESOLUTION)
-    parser.add_argument("--seen", default=f"{mesh.SEEN_OPACITY:g}",
-                        help="comma-separated SEEN_OPACITY values, one row each")
     args = parser.parse_args(argv)
     print(machine())
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-capture-mesh-") as folder:
         by_silhouette = silhouette_threshold(args.model, args.resolution)
-        variants = [("silhouette", ["--threshold", f"{by_silhouette:.6g}", "--keep-unseen"], None),
-                    ("depth, --keep-unseen", ["--keep-unseen"], None)]
-        variants += [(f"depth, seen at {float(o):g}", [], float(o)) for o in args.seen.split(",")]
-        default = mesh.SEEN_OPACITY
-        for name, extra, seen in variants:
-            out = Path(folder) / "mesh.ply"
-            mesh.SEEN_OPACITY = default if seen is None else seen
+        variants = [("silhouette", ["--threshold", f"{by_silhouette:.6g}", "--keep-unseen"]),
+                    ("depth, --keep-unseen", ["--keep-unseen"]),
+                    ("depth, seen faces", [])]
+        variants.append(("points (`--points`)", None))
+        for name, extra in variants:
+            out = Path(folder) / "geometry.ply"
             start = time.perf_counter()
-            cli.main([str(args.model), "--mesh", str(out), "--resolution",
-                      str(args.resolution), *extra])
+            cli.main([str(args.model), "--points", str(out)] if extra is None else
+                     [str(args.model), "--mesh", str(out), "--resolution", str(args.resolution),
+                      *extra])
             seconds = time.perf_counter() - start
             d = room_distances(out)
             rows.append([name, f"{len(d):,}", f"{100 * np.median(d):.1f}",
                          f"{100 * np.percentile(d, 90):.1f}",
                          *(f"{100 * np.mean(d < r):.1f}" for r in (0.05, 0.10, 0.25)),
                          f"{seconds:.1f}"])
-        mesh.SEEN_OPACITY = default
     print(table(["rule", "vertices", "median cm", "90 % cm", "≤ 5 cm %", "≤ 10 cm %",
                  "≤ 25 cm %", "s"], rows))
     return 0

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from export.format.progress import progress_bar
 
-from export import mesh, threshold
+from export import mesh, threshold, warped
 from export.format.conventions import to_data_frame, view_intrinsics
 from export.format.cli import (OneLineArgumentParser, int_at_least, non_negative_int,
                                positive_float, positive_int)
@@ -103,7 +103,9 @@ def _add_geometry_arguments(parser: OneLineArgumentParser) -> None:
                                "IoU). Higher: a thinner, crisper surface, holes where the model "
                                "is faint; lower: a fatter one that picks up fog. The σ range "
                                "found is printed; bench/bench_mesh.py sweeps it against "
-                               "held-out silhouettes")
+                               "held-out silhouettes. A forward or unbounded model (a capture, "
+                               "opaque in every pixel) is calibrated on depth instead: see "
+                               "--keep-unseen")
     geometry.add_argument("--box", type=mesh.parse_box, default=None,
                           metavar="auto|x0,y0,z0,x1,y1,z1",
                           help="region to mesh, and with --points the points to keep, in the "
@@ -122,10 +124,10 @@ def _add_geometry_arguments(parser: OneLineArgumentParser) -> None:
                           help="a forward or unbounded model (a capture): keep the faces no "
                                "training view sees. By default a face goes when every training "
                                "view (its rays at ≤ "
-                               f"{mesh.CARVE_WIDTH} px through the σ grid) shows its vertices "
-                               f"behind where it is {100 * mesh.SEEN_OPACITY:g} %% opaque, or "
-                               "not at all (fog behind a wall, "
-                               "beyond the room, a surface's back); and the auto threshold is "
+                               f"{warped.CARVE_WIDTH} px through the σ grid) shows its vertices "
+                               "behind the surface its rays meet first, or not at all (fog "
+                               "behind a wall, beyond the room, a surface's back); and the auto "
+                               "threshold is "
                                "the σ the most of those rays meet first where they turn opaque "
                                "(every pixel of a capture is opaque: its silhouettes say "
                                "nothing)")
@@ -238,7 +240,7 @@ def _write_mesh(args, model, source: str) -> None:
         if not scene_model.warped:
             return rgb, sigma
         sigma = scene_model.sample_density(points, np.reshape(sigma, -1))
-        keep = mesh.in_warped_space(scene_model, points)  # beyond its end: no world there
+        keep = warped.in_warped_space(scene_model, points)  # beyond its end: no world there
         if world_box is not None:  # the warped box's corners lie outside the asked one
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 world = scene_model.unwarp_points(np.where(keep[:, None], points, 0.0))
@@ -277,13 +279,22 @@ def _write_mesh(args, model, source: str) -> None:
         sigma = calibration.threshold
         auto = (f" (auto: its surface covers the model's own silhouettes of "
                 f"{threshold.CALIBRATION_VIEWS} training views with IoU {calibration.iou:.3f})")
-    result, dropped = mesh.extract_mesh(infer, grid, sigma, min_component, args.chunk,
-                                        scene_model)
+    if scene_model.warped:
+        result, dropped = warped.extract_mesh(infer, grid, sigma, scene_model, min_component,
+                                              args.chunk)
+    else:
+        result, dropped = mesh.extract_mesh(infer, grid, sigma, min_component, args.chunk)
     if views and not args.keep_unseen:
         faces = len(result.faces)
-        seen = mesh.seen_by_views(scene_model.warp_points(result.vertices), scene_model, views,
-                                  grid.spacing)
-        result, unseen = mesh.drop_unseen_faces(result, seen)
+        seen = warped.seen_by_views(scene_model.warp_points(result.vertices), scene_model, views,
+                                    grid, sigma, float(model.metadata["near"]),
+                                    float(model.metadata["far"]))
+        result, unseen = warped.drop_unseen_faces(result, seen)
+        if len(result.faces) == 0:
+            raise UserError(f"{source}: none of the {faces:,} faces of the surface at σ = "
+                            f"{sigma:.4g} is seen by the {len(views)} training views (all "
+                            "behind others, or outside them): nothing to write; --keep-unseen "
+                            "keeps them")
         print(f"{unseen:,} of {faces:,} faces that none of the {len(views)} training views "
               "sees (behind the surfaces they show, or outside them) dropped (--keep-unseen "
               "keeps them)")
@@ -299,28 +310,27 @@ def _threshold(text: str) -> float | None:
     return None if text.strip().lower() == "auto" else positive_float(text)
 
 
-def depth_views(metadata: dict, grid: mesh.SigmaGrid) -> list[mesh.DepthView]:
-    """Every training view of a warped scene model at most mesh.CARVE_WIDTH wide, each pixel's
+def depth_views(metadata: dict, grid: mesh.SigmaGrid) -> list[warped.DepthView]:
+    """Every training view of a warped scene model at most warped.CARVE_WIDTH wide, each pixel's
     depth where its ray turns opaque in the σ grid (`threshold.grid_surface_depths`): what
-    `mesh.seen_by_views` and `calibrate_on_depth_views` look through."""
+    `warped.seen_by_views` and `calibrate_on_depth_views` look through."""
     H, W = int(metadata["height"]), int(metadata["width"])
-    w = min(W, mesh.CARVE_WIDTH)
+    w = min(W, warped.CARVE_WIDTH)
     h = max(1, round(H * w / W))
     K = view_intrinsics(np.asarray(metadata["intrinsics"], np.float64), (H, W), (h, w))
     scene_model = SceneModel.from_dict(metadata.get("scene_model"))
     views = []
     for pose in progress_bar(metadata["poses"], desc="depth views", unit="view", disable=None):
         origins, directions = get_rays(h, w, K, pose)
-        depth, seen_until = threshold.grid_surface_depths(
-            grid, origins, directions, float(metadata["near"]), float(metadata["far"]),
-            scene_model, (threshold.SURFACE_OPACITY, mesh.SEEN_OPACITY))
-        views.append(mesh.DepthView(np.asarray(pose, np.float64), K, depth.reshape(h, w),
-                                    seen_until.reshape(h, w)))
+        depth = threshold.grid_surface_depths(grid, origins, directions,
+                                              float(metadata["near"]), float(metadata["far"]),
+                                              scene_model)
+        views.append(warped.DepthView(np.asarray(pose, np.float64), K, depth.reshape(h, w)))
     return views
 
 
 def calibrate_on_depth_views(metadata: dict, grid: mesh.SigmaGrid,
-                             views: list[mesh.DepthView]) -> threshold.DepthCalibration:
+                             views: list[warped.DepthView]) -> threshold.DepthCalibration:
     """`threshold.calibrate_on_depth` on at most DEPTH_CALIBRATION_RAYS of the views' rays
     that turn opaque, drawn at random (seed 0)."""
     origins, directions, depths = [], [], []

@@ -16,21 +16,13 @@ scale again), so the mesh lines up with the user's cameras. `--box` is given in 
 
 Threshold: the σ of the surface, `export.threshold` (calibrated on the model by default).
 
-Warped scene models (`export.format.scene_model`: forward, unbounded): σ's grid lies in the
-network's space (NDC, the contracted cube), where the field's own resolution is (a world grid
-would spend its points on the far room of a forward scene, or miss it), over the model's
-space up to its last sample (forward) or the image of the world cube ± UNBOUNDED_GEOMETRY_EXTENT
-(unbounded, `scene_box`), or the image of a `--box` (`warped_box`, the points outside the box
-itself at σ = 0). An unbounded scene's σ is taken per unit of its sample spacing s
-(`SceneModel.sample_density`), so that one iso-level is the same opacity a sample near the
-cameras and out in the room. The surface comes back in the world: vertices unwarped, normals
-turned by the warp's Jacobian (`unwarp_normals`), colours looking along the world's normals.
-Points: a ray's rendered depth is along its warped ray for a forward scene
-(`SceneModel.points_at`); an unbounded scene keeps those inside ± UNBOUNDED_GEOMETRY_EXTENT
-unless `--box` says otherwise (`default_points_box`).
-
-Grid: `resolution` points along the box's longest side, cubic cells (the shorter sides get
-fewer points), indexed [x, y, z].
+Warped scene models (`export.format.scene_model`: forward, unbounded, i.e. captures): σ's grid
+lies in the network's space, over the model's space up to its last sample (forward) or the
+image of the world cube ± UNBOUNDED_GEOMETRY_EXTENT (unbounded, `scene_box`), or the image of a
+`--box` (`warped_box`); the surface goes back to the world in `export.warped`. Points: a ray's
+rendered depth is along its warped ray for a forward scene (`SceneModel.points_at`); an
+unbounded scene keeps those inside ± UNBOUNDED_GEOMETRY_EXTENT unless `--box` says otherwise
+(`default_points_box`).
 """
 
 from __future__ import annotations
@@ -53,8 +45,7 @@ from export.format.conventions import from_data_frame, to_data_frame
 from export.format.errors import UserError, atomic_path
 from export.format.metadata import IMAGE_KIND
 from export.format.occupancy import OccupancyGrid
-from export.format.scene_model import (FORWARD, UNBOUNDED_GEOMETRY_EXTENT, SceneModel,
-                                       contract, to_sample_space)
+from export.format.scene_model import FORWARD, UNBOUNDED_GEOMETRY_EXTENT, SceneModel, contract
 from viewer.rays import get_rays
 
 Infer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -305,85 +296,6 @@ def evaluate_sigma(infer: Infer, box: Box, resolution: int = DEFAULT_RESOLUTION,
     return SigmaGrid(sigma, np.array([a[0] for a in axes], np.float64), spacing, done)
 
 
-# --- what the training views see (warped scene models) --------------------------------------
-
-SEEN_OPACITY = 0.8
-"""`seen_by_views`: a view sees along a pixel's ray until its opacity reaches this (the light
-left, a fifth, is what a photo can still show behind fog) ..."""
-CARVE_CELLS = 3.0
-"""... and this many grid spacings beyond."""
-CARVE_WIDTH = 128
-"""The training views `seen_by_views` looks through are this many rays wide at most."""
-
-
-@dataclass
-class DepthView:
-    """A training view's depths: pose [4, 4] camera-to-world (model frame, OpenCV axes), K
-    [3, 3] at its h × w; depth [h, w] where each pixel's ray turns opaque (SURFACE_OPACITY,
-    t as the samples count it; `threshold.grid_surface_depths`), seen_until [h, w] where its
-    opacity reaches SEEN_OPACITY; +inf where it never does."""
-
-    pose: np.ndarray
-    K: np.ndarray
-    depth: np.ndarray
-    seen_until: np.ndarray
-
-
-def seen_by_views(points, scene_model: SceneModel, views: list[DepthView], spacing: float,
-                  chunk: int = 1 << 20) -> np.ndarray:
-    """[n] bool: warped points [n, 3] (the network's space) that some training view sees.
-
-    A capture's field is free behind its surfaces and outside the cameras' frusta, where no
-    photo constrains it: fog there is not what the capture shows, but marching cubes meshes
-    it (the room behind fern's wall, the space beyond a room's), and a surface's own back is
-    no photo's either. A point is seen when the ray of some view's pixel it projects to
-    reaches SEEN_OPACITY no more than CARVE_CELLS grid spacings (`spacing`) before it (in the
-    sample space: NDC depth t, an unbounded scene's s). Warped scene models only: an
-    object's σ grid already lies within its visual hull."""
-    if not scene_model.warped:
-        raise ValueError("seen_by_views is for warped scene models (forward, unbounded)")
-    forward = scene_model.kind == FORWARD
-    tolerance = CARVE_CELLS * spacing * (0.5 if forward else 1.0)  # z' = −1 + 2t
-    lenient = []
-    for view in views:
-        depth = np.asarray(view.seen_until, np.float64)
-        lenient.append(to_sample_space(depth) if scene_model.contracted else depth)
-    points = np.asarray(points, np.float64).reshape(-1, 3)
-    seen = np.zeros(len(points), bool)
-    for first in range(0, len(points), chunk):
-        warped = points[first:first + chunk]
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            world = scene_model.unwarp_points(within_warped_space(scene_model, warped))
-        part = seen[first:first + chunk]  # a view: writes land in seen
-        for view, depth in zip(views, lenient):
-            pose, K = np.asarray(view.pose, np.float64), np.asarray(view.K, np.float64)
-            camera = (world - pose[:3, 3]) @ pose[:3, :3]  # Rᵀ(p − c), row by row
-            z = camera[:, 2]
-            front = z > 1e-9
-            z_safe = np.where(front, z, 1.0)
-            u = np.rint(K[0, 0] * camera[:, 0] / z_safe + K[0, 2])
-            v = np.rint(K[1, 1] * camera[:, 1] / z_safe + K[1, 2])
-            h, w = depth.shape
-            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            t = 0.5 * (warped[:, 2] + 1.0) if forward else z  # along the pixel's ray
-            q = to_sample_space(t) if scene_model.contracted else t
-            rows, cols = v[inside].astype(np.int64), u[inside].astype(np.int64)
-            part[inside] |= q[inside] <= depth[rows, cols] + tolerance
-    return seen
-
-
-def drop_unseen_faces(result: "Mesh", seen: np.ndarray) -> tuple["Mesh", int]:
-    """(`result` without the faces none of whose vertices is `seen` [V] bool, and without the
-    vertices no face keeps; how many faces went)."""
-    keep = seen[result.faces].any(axis=1)
-    faces = result.faces[keep]
-    used = np.zeros(len(result.vertices), bool)
-    used[faces.reshape(-1)] = True
-    renumber = np.cumsum(used) - 1
-    return Mesh(result.vertices[used], renumber[faces].astype(np.int32), result.normals[used],
-                result.colors[used]), int((~keep).sum())
-
-
 # --- surface ---------------------------------------------------------------------------------
 
 def drop_small_components(inside: np.ndarray, min_size: int) -> tuple[np.ndarray, int]:
@@ -491,67 +403,11 @@ def vertex_colors(infer: Infer, vertices: np.ndarray, normals: np.ndarray,
 
 
 def extract_mesh(infer: Infer, grid: SigmaGrid, threshold: float, min_component: int = 1,
-                 chunk: int = 1 << 16, scene_model: SceneModel = SceneModel()
-                 ) -> tuple[Mesh, int]:
+                 chunk: int = 1 << 16) -> tuple[Mesh, int]:
     """`extract_surface` + `vertex_colors`: (the coloured mesh, blobs dropped). A warped scene
-    model's grid lies in the network's space: the mesh comes back in the world (vertices
-    unwarped, normals turned by the warp's Jacobian, `unwarp_normals`), each vertex coloured
-    by the network at its warped point looking along the world's inward normal."""
+    model's grid: `export.warped.extract_mesh`."""
     vertices, faces, normals, dropped = extract_surface(grid, threshold, min_component)
-    if not scene_model.warped:
-        return Mesh(vertices, faces, normals, vertex_colors(infer, vertices, normals, chunk)), \
-            dropped
-    world = scene_model.unwarp_points(within_warped_space(scene_model, vertices))
-    world_normals = unwarp_normals(scene_model, world, normals)
-    colors = vertex_colors(infer, vertices, world_normals, chunk)
-    return Mesh(world.astype(np.float32), faces, world_normals, colors), dropped
-
-
-WARPED_SPACE_EDGE = 1e-6
-"""How far inside the end of the warped space (an unbounded scene's ‖y‖∞ = 2, a forward
-scene's z' = 1: the world's infinity) `within_warped_space` keeps a vertex."""
-
-
-def in_warped_space(scene_model: SceneModel, points) -> np.ndarray:
-    """[...] bool: warped points [..., 3] that are the image of a world point (an unbounded
-    scene's ‖y‖∞ < 2, a forward scene's z' < 1; every point of an object's)."""
-    points = np.asarray(points, np.float64)
-    if scene_model.contracted:
-        return np.max(np.abs(points), axis=-1) < 2.0
-    if scene_model.kind == FORWARD:
-        return points[..., 2] < 1.0
-    return np.ones(points.shape[:-1], bool)
-
-
-def within_warped_space(scene_model: SceneModel, points) -> np.ndarray:
-    """Warped points [V, 3] moved just inside the end of the warped space where they lie at or
-    beyond it (a vertex marching cubes put between the last point with σ and the first
-    beyond the end, whose σ is 0), so that every one has a world point (float64)."""
-    points = np.array(points, np.float64)
-    edge = 2.0 * (1.0 - WARPED_SPACE_EDGE)
-    if scene_model.contracted:
-        r = np.max(np.abs(points), axis=-1, keepdims=True)
-        points *= np.minimum(1.0, edge / np.maximum(r, 1e-300))
-    elif scene_model.kind == FORWARD:
-        points[:, 2] = np.minimum(points[:, 2], 1.0 - WARPED_SPACE_EDGE)
-    return points
-
-
-def unwarp_normals(scene_model: SceneModel, world_points, normals) -> np.ndarray:
-    """[V, 3] float32 unit normals in the world of a surface whose normals in the warped
-    space are `normals` [V, 3], at its world points [V, 3]: a normal is a covector, so it
-    turns by Jᵀ, J = ∂warp/∂world at the point (central differences, float64)."""
-    p = np.asarray(world_points, np.float64)
-    n = np.asarray(normals, np.float64)
-    h = 1e-6 * (1.0 + np.max(np.abs(p), axis=1, keepdims=True))
-    turned = np.zeros_like(p)
-    for axis in range(3):
-        step = np.zeros_like(p)
-        step[:, axis] = h[:, 0]
-        column = (scene_model.warp_points(p + step) - scene_model.warp_points(p - step)) / (2 * h)
-        turned[:, axis] = np.einsum("vi,vi->v", column, n)  # (Jᵀ n)_axis = Σᵢ J_i,axis nᵢ
-    length = np.linalg.norm(turned, axis=1, keepdims=True)
-    return (turned / np.maximum(length, 1e-300)).astype(np.float32)
+    return Mesh(vertices, faces, normals, vertex_colors(infer, vertices, normals, chunk)), dropped
 
 
 # --- point cloud -----------------------------------------------------------------------------

@@ -137,24 +137,37 @@ def calibrate_threshold(ray_sigma: np.ndarray, silhouette: np.ndarray,
 
 def grid_surface_depths(grid: SigmaGrid, origins: np.ndarray, directions: np.ndarray,
                         near: float, far: float, scene_model: SceneModel = SceneModel(),
-                        opacities: tuple[float, ...] = (SURFACE_OPACITY,)) -> np.ndarray:
-    """[len(opacities), n] the depths t at which each ray's opacity through the grid reaches
-    each of `opacities` (+inf where it never does): its σ composited as the renderers do, δ the
-    step between `ray_steps` (in s for an unbounded scene, whose grid holds σ per unit of s).
-    At SURFACE_OPACITY, the median of the ray's weights, where a render's Σwt / Σw is their
-    mean: an unbounded ray's mean runs far out with the little weight its far samples (t up to
-    1000) keep."""
+                        opacity: float = SURFACE_OPACITY) -> np.ndarray:
+    """[n] the depth t at which each ray's opacity through the grid reaches `opacity` (+inf
+    where it never does): its σ composited as the renderers do, δ the step between
+    `ray_steps` (in s for an unbounded scene, whose grid holds σ per unit of s). At
+    SURFACE_OPACITY, the median of the ray's weights, where a render's Σwt / Σw is their
+    mean: an unbounded ray's mean runs far out with the little weight its far samples (t up
+    to 1000) keep."""
     ts = ray_steps(grid, origins, directions, near, far, scene_model)
     position = to_sample_space(ts) if scene_model.contracted else ts
     step = np.diff(position, append=position[-1])
-    needed = -np.log1p(-np.asarray(opacities, np.float64))  # their optical depths
-    depths = np.full((len(needed), len(np.reshape(origins, (-1, 3)))), np.inf)
+    needed = -math.log1p(-opacity)  # its optical depth
+    depths = np.full(len(np.reshape(origins, (-1, 3))), np.inf)
     for first, sigma in ray_profiles(grid, origins, directions, ts, scene_model):
         optical = np.cumsum(sigma.astype(np.float64) * step, axis=1)
-        for row, level in enumerate(needed):
-            index = (optical < level).sum(axis=1)
-            depths[row, first:first + len(sigma)] = np.where(
-                index < len(ts), ts[np.minimum(index, len(ts) - 1)], np.inf)
+        index = (optical < needed).sum(axis=1)
+        depths[first:first + len(sigma)] = np.where(index < len(ts),
+                                                    ts[np.minimum(index, len(ts) - 1)], np.inf)
+    return depths
+
+
+def grid_first_crossings(grid: SigmaGrid, origins: np.ndarray, directions: np.ndarray,
+                         near: float, far: float, level: float,
+                         scene_model: SceneModel = SceneModel()) -> np.ndarray:
+    """[n] the depth t of each ray's first grid point with σ > level (+inf where none): where
+    it meets the surface {σ > level}, the mesh at that threshold."""
+    ts = ray_steps(grid, origins, directions, near, far, scene_model)
+    depths = np.full(len(np.reshape(origins, (-1, 3))), np.inf)
+    for first, sigma in ray_profiles(grid, origins, directions, ts, scene_model):
+        above = sigma > level
+        index = np.argmax(above, axis=1)
+        depths[first:first + len(sigma)] = np.where(above.any(axis=1), ts[index], np.inf)
     return depths
 
 

@@ -55,12 +55,13 @@ OBJ_ATOL = 1e-4  # OBJ text: colours with 4 decimals, coordinates with 6
 
 
 def sphere_graph(centers=(CENTER, HIDDEN, FLOATER), radii=(RADIUS, HIDDEN_RADIUS, FLOATER_RADIUS),
-                 contracted: bool = False):
+                 contracted: bool = False, fog: tuple[float, float, float] | None = None):
     """points, directions -> sigma = SIGMA_INSIDE inside the sphere or either blob (or the
     balls `centers`, `radii` given), 0 elsewhere (a step, like a sharp NeRF surface); rgb =
     (RED, GREEN, 0.5 + 0.4·d̂_z). An analytic graph (onnx.helper): milliseconds, where an export
     of the same torch module takes seconds. contracted: σ as a trained unbounded field has it,
-    as opaque a sample step anywhere: SIGMA_INSIDE / step_scale, i.e. × min(1, (2 − ‖p‖∞)²)."""
+    as opaque a sample step anywhere: SIGMA_INSIDE / step_scale, i.e. × min(1, (2 − ‖p‖∞)²).
+    fog (z0, z1, σ): σ more in the slab z0 < z < z1."""
     centers = np.stack(centers).astype(np.float32)
     radii2 = np.float32(radii) ** 2
     blue = np.zeros((3, 3), np.float32)
@@ -74,7 +75,7 @@ def sphere_graph(centers=(CENTER, HIDDEN, FLOATER), radii=(RADIUS, HIDDEN_RADIUS
         helper.make_node("Cast", ["inside_each"], ["inside_float"], to=TensorProto.FLOAT),
         helper.make_node("ReduceMax", ["inside_float"], ["inside"], axes=[1], keepdims=1),
         helper.make_node("Mul", ["inside", "sigma_inside"],
-                         ["sigma_sample" if contracted else "sigma"]),
+                         ["sigma_balls" if fog else "sigma_sample" if contracted else "sigma"]),
         helper.make_node("Mul", ["directions", "directions"], ["d2"]),
         helper.make_node("ReduceSum", ["d2", "axis1"], ["d_norm2"], keepdims=1),
         helper.make_node("Sqrt", ["d_norm2"], ["d_norm"]),
@@ -82,6 +83,21 @@ def sphere_graph(centers=(CENTER, HIDDEN, FLOATER), radii=(RADIUS, HIDDEN_RADIUS
         helper.make_node("MatMul", ["unit", "blue"], ["blue_part"]),
         helper.make_node("Add", ["blue_part", "base"], ["rgb"]),
     ]
+    constants = {}
+    if fog:
+        nodes += [
+            helper.make_node("Slice", ["points", "z_first", "z_stop", "axis1"], ["z"]),
+            helper.make_node("Greater", ["z", "fog_low"], ["above"]),
+            helper.make_node("Less", ["z", "fog_high"], ["below"]),
+            helper.make_node("And", ["above", "below"], ["in_fog"]),
+            helper.make_node("Cast", ["in_fog"], ["in_fog_float"], to=TensorProto.FLOAT),
+            helper.make_node("Mul", ["in_fog_float", "fog_sigma"], ["sigma_fog"]),
+            helper.make_node("Add", ["sigma_balls", "sigma_fog"],
+                             ["sigma_sample" if contracted else "sigma"]),
+        ]
+        constants |= {"z_first": np.int64([2]), "z_stop": np.int64([3]),
+                      "fog_low": np.float32([fog[0]]), "fog_high": np.float32([fog[1]]),
+                      "fog_sigma": np.float32([fog[2]])}
     if contracted:
         nodes += [
             helper.make_node("Abs", ["points"], ["absolute"]),
@@ -91,9 +107,7 @@ def sphere_graph(centers=(CENTER, HIDDEN, FLOATER), radii=(RADIUS, HIDDEN_RADIUS
             helper.make_node("Min", ["left2", "one"], ["per_step"]),
             helper.make_node("Mul", ["sigma_sample", "per_step"], ["sigma"]),
         ]
-        constants = {"two": np.float32([2.0]), "one": np.float32([1.0])}
-    else:
-        constants = {}
+        constants |= {"two": np.float32([2.0]), "one": np.float32([1.0])}
     constants |= {"axis1": np.int64([1]), "axis2": np.int64([2]), "centers": centers,
                  "radii2": radii2, "sigma_inside": np.float32([SIGMA_INSIDE]), "blue": blue,
                  "base": np.float32([RED, GREEN, 0.5])}
@@ -748,6 +762,21 @@ def test_auto_threshold_of_an_unbounded_scene_follows_its_curved_rays(tmp_path, 
     check_far_ball(result)
 
 
+def test_a_mesh_no_view_sees_is_one_line(tmp_path, capsys, battery):
+    """A ball inside the forward model's box but outside every image: at z' = 0.3 (world z =
+    2.9) the cameras see x' up to 2.5 · (0.1 / 2.9 + 12 / 30) = 1.09 (to the last pixel's edge);
+    it spans 1.11 … 1.23."""
+    metadata = build_metadata("nerf", {}, warped_config("forward"), {}, opset=17)
+    path = save_model(sphere_graph([np.array([1.17, 0.0, 0.3])], [0.06]), metadata,
+                      tmp_path / "aside.onnx")
+    out = tmp_path / "m.ply"
+    battery.refused(capsys, lambda: cli.main([str(path), "--mesh", str(out), "--threshold",
+                                              str(SIGMA_INSIDE / 2), "--resolution", "64",
+                                              "--min-component", "0"]),
+                    "is seen by the 3 training views", "--keep-unseen")
+    assert not out.exists()
+
+
 def test_a_forward_box_nearer_than_the_near_plane_is_one_line(warped, tmp_path, capsys):
     # data frame z = 2 · z_model + 3: the model's z from −1 to 0.5, all before z = 1
     line = error_line(capsys, warped["forward"], "--mesh", tmp_path / "m.ply",
@@ -771,14 +800,15 @@ def test_grid_surface_depth_is_where_a_ray_turns_half_opaque():
     grid = line_grid([np.where(x >= 0.5, 10.0, 0.0), np.full(101, 0.5)])
     origins = np.array([[0.0, 0.0, 0.0], [0.0, 0.01, 0.0]])
     directions = np.array([[1.0, 0.0, 0.0]] * 2)
-    depths, = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0)
+    depths = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0)
     assert depths[0] == pytest.approx(0.5 + math.log(2) / 10, abs=0.0101)
     assert depths[1] == np.inf
-    # where 80 % opaque (mesh.SEEN_OPACITY: what a view still sees through): ln 5 / 10 after
-    half, most = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0,
-                                               opacities=(0.5, 0.8))
-    np.testing.assert_array_equal(half, depths)
+    # 80 % opaque: ln 5 / 10 after; the first grid point above σ = 5 (of the surface the mesh
+    # at that level has): x = 0.5 (its nearest grid point's), none above 1
+    most = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0, opacity=0.8)
     assert most[0] == pytest.approx(0.5 + math.log(5) / 10, abs=0.0101) and most[1] == np.inf
+    crossings = threshold.grid_first_crossings(grid, origins, directions, 0.0, 1.0, 5.0)
+    assert crossings[0] == pytest.approx(0.5, abs=0.0051) and crossings[1] == np.inf
 
 
 def test_depth_calibration_meshes_surfaces_not_the_fog_a_silhouette_would():
@@ -792,7 +822,7 @@ def test_depth_calibration_meshes_surfaces_not_the_fog_a_silhouette_would():
     grid = line_grid([a] * 6 + [b] * 4)
     origins = np.column_stack((np.zeros(10), 0.01 * np.arange(10), np.zeros(10)))
     directions = np.tile([1.0, 0.0, 0.0], (10, 1))
-    depths, = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0)
+    depths = threshold.grid_surface_depths(grid, origins, directions, 0.0, 1.0)
     assert np.isfinite(depths).all()
     by_depth = threshold.calibrate_on_depth(grid, origins, directions, depths, 0.0, 1.0)
     assert 3.0 < by_depth.threshold < 1000.0 and by_depth.agreement == pytest.approx(0.6)
@@ -806,18 +836,25 @@ HIDDEN_NDC, HIDDEN_NDC_RADIUS = np.array([0.0, 0.0, 0.85]), 0.08
 z' 0.7; these cameras' rays run along z')."""
 
 
+FOG = (-0.9, -0.3, 20.0)
+"""A fog slab before the balls (NDC z' −0.9 to −0.3: t 0.05 to 0.35, optical depth 6, 99.8 %
+opaque) of σ below the mesh's level: the mesh has no fog, so it hides nothing of the mesh."""
+
+
 def test_faces_no_training_view_sees_are_dropped_unless_kept(tmp_path, capsys):
     """The hidden ball and the front ball's back (no camera sees either) go; the front ball's
-    face stays, open, with no cut surface inside it."""
+    face stays, open, with no cut surface inside it, though the field's fog before it is
+    opaque."""
     metadata = build_metadata("nerf", {}, warped_config("forward"), {}, opset=17)
-    path = save_model(sphere_graph([NDC_BALL, HIDDEN_NDC], [NDC_BALL_RADIUS, HIDDEN_NDC_RADIUS]),
-                      metadata, tmp_path / "hidden.onnx")
+    path = save_model(sphere_graph([NDC_BALL, HIDDEN_NDC], [NDC_BALL_RADIUS, HIDDEN_NDC_RADIUS],
+                                   fog=FOG), metadata, tmp_path / "hidden.onnx")
     ndc = SceneModel.from_dict(metadata["scene_model"])
     capsys.readouterr()
     carved = ndc.warp_points(warped_mesh(path, tmp_path, "--threshold", SIGMA_INSIDE / 2)["xyz"])
     assert "faces that none of the 3 training views sees" in capsys.readouterr().out
     assert distance_to(carved, HIDDEN_NDC).min() > HIDDEN_NDC_RADIUS + 0.05
     assert np.abs(distance_to(carved, NDC_BALL) - NDC_BALL_RADIUS).max() <= 2.2 / 47
+    assert np.sum(carved[:, 2] < NDC_BALL[2]) > 300  # the face the cameras see, fog or not
     # the front half stays (the cameras look down +z'), the back goes but for a band by the
     # silhouette's edge, where the back lies within CARVE_CELLS of the front (polar angle ≳ 74°)
     assert np.mean(carved[:, 2] > NDC_BALL[2]) < 0.3
