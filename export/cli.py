@@ -235,18 +235,7 @@ def _write_mesh(args, model, source: str) -> None:
     min_component = (mesh.default_min_component(args.resolution) if args.min_component is None
                      else args.min_component)
 
-    def infer(points, directions):
-        rgb, sigma = model.run(points, directions, chunk=args.chunk)
-        if not scene_model.warped:
-            return rgb, sigma
-        sigma = scene_model.sample_density(points, np.reshape(sigma, -1))
-        keep = warped.in_warped_space(scene_model, points)  # beyond its end: no world there
-        if world_box is not None:  # the warped box's corners lie outside the asked one
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                world = scene_model.unwarp_points(np.where(keep[:, None], points, 0.0))
-            keep &= mesh.inside_box(world, world_box)
-        return rgb, np.where(keep, sigma, 0.0).astype(np.float32)
-
+    infer = _grid_infer(model, scene_model, world_box, args.chunk)
     bars = []  # made at the first call, when the number of points to evaluate is known
 
     def progress(done: int, total: int) -> None:
@@ -285,24 +274,48 @@ def _write_mesh(args, model, source: str) -> None:
     else:
         result, dropped = mesh.extract_mesh(infer, grid, sigma, min_component, args.chunk)
     if views and not args.keep_unseen:
-        faces = len(result.faces)
-        seen = warped.seen_by_views(scene_model.warp_points(result.vertices), scene_model, views,
-                                    grid, sigma, float(model.metadata["near"]),
-                                    float(model.metadata["far"]))
-        result, unseen = warped.drop_unseen_faces(result, seen)
-        if len(result.faces) == 0:
-            raise UserError(f"{source}: none of the {faces:,} faces of the surface at σ = "
-                            f"{sigma:.4g} is seen by the {len(views)} training views (all "
-                            "behind others, or outside them): nothing to write; --keep-unseen "
-                            "keeps them")
-        print(f"{unseen:,} of {faces:,} faces that none of the {len(views)} training views "
-              "sees (behind the surfaces they show, or outside them) dropped (--keep-unseen "
-              "keeps them)")
+        result = _drop_unseen(result, model.metadata, views, grid, sigma, source)
     mesh.write_mesh(args.mesh, mesh.in_data_frame(result, frame))
     size_mb = args.mesh.stat().st_size / 1e6
     print(f"threshold σ = {sigma:.4g}{auto}: {len(result.vertices):,} vertices, "
           f"{len(result.faces):,} faces, {dropped} floater(s) under {min_component} points "
           f"dropped -> {args.mesh} ({size_mb:.1f} MB) in {time.perf_counter() - start:.1f} s")
+
+
+def _grid_infer(model, scene_model: SceneModel, world_box: mesh.Box | None, chunk: int):
+    """The σ grid's infer(points, directions): the model's, and for a warped scene model σ per
+    unit of its sample spacing (`SceneModel.sample_density`), 0 beyond the end of its space
+    and, given a --box, outside it (the warped box's corners lie outside the asked one)."""
+    def infer(points, directions):
+        rgb, sigma = model.run(points, directions, chunk=chunk)
+        if not scene_model.warped:
+            return rgb, sigma
+        sigma = scene_model.sample_density(points, np.reshape(sigma, -1))
+        keep = warped.in_warped_space(scene_model, points)
+        if world_box is not None:
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                world = scene_model.unwarp_points(np.where(keep[:, None], points, 0.0))
+            keep &= mesh.inside_box(world, world_box)
+        return rgb, np.where(keep, sigma, 0.0).astype(np.float32)
+    return infer
+
+
+def _drop_unseen(result: mesh.Mesh, metadata: dict, views: list[warped.DepthView],
+                 grid: mesh.SigmaGrid, sigma: float, source: str) -> mesh.Mesh:
+    """A capture's mesh without the faces no training view sees (`warped.seen_by_views`),
+    said in a line; UserError when none is left."""
+    faces = len(result.faces)
+    scene_model = SceneModel.from_dict(metadata.get("scene_model"))
+    seen = warped.seen_by_views(scene_model.warp_points(result.vertices), scene_model, views,
+                                grid, sigma, float(metadata["near"]), float(metadata["far"]))
+    result, unseen = warped.drop_unseen_faces(result, seen)
+    if len(result.faces) == 0:
+        raise UserError(f"{source}: none of the {faces:,} faces of the surface at σ = "
+                        f"{sigma:.4g} is seen by the {len(views)} training views (all behind "
+                        "others, or outside them): nothing to write; --keep-unseen keeps them")
+    print(f"{unseen:,} of {faces:,} faces that none of the {len(views)} training views sees "
+          "(behind the surfaces they show, or outside them) dropped (--keep-unseen keeps them)")
+    return result
 
 
 def _threshold(text: str) -> float | None:
