@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from export.format.progress import progress_bar
 from export.format.scene_model import FORWARD, SceneModel, to_sample_space
 from export.mesh import Infer, Mesh, SigmaGrid, extract_surface, vertex_colors
 from export.threshold import grid_first_crossings
@@ -125,7 +126,7 @@ def seen_by_views(points, scene_model: SceneModel, views: list[DepthView], grid:
     forward = scene_model.kind == FORWARD
     tolerance = CARVE_CELLS * grid.spacing * (0.5 if forward else 1.0)  # z' = −1 + 2t
     surfaces = []
-    for view in views:
+    for view in progress_bar(views, desc="surface seen", unit="view", disable=None):
         h, w = view.depth.shape
         origins, directions = get_rays(h, w, view.K, view.pose)
         first = grid_first_crossings(grid, origins, directions, near, far, level,
