@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import plyfile  # noqa: E402
 
 from bench.common import machine, show_defaults, table  # noqa: E402
-from export import cli, mesh, warped  # noqa: E402
+from export import cli, mesh  # noqa: E402
 from export.format.occupancy import OccupancyGrid  # noqa: E402
 from export.format.runtime import open_model  # noqa: E402
 from export.format.scene_model import SceneModel  # noqa: E402
@@ -62,12 +62,7 @@ def silhouette_threshold(model_path: Path, resolution: int) -> float:
     model = open_model(model_path)
     occupancy = OccupancyGrid.from_metadata(model.metadata)
     scene_model = SceneModel.from_dict(model.metadata.get("scene_model"))
-
-    def infer(points, directions):
-        rgb, sigma = model.run(points, directions)
-        sigma = scene_model.sample_density(points, np.reshape(sigma, -1))
-        return rgb, np.where(warped.in_warped_space(scene_model, points), sigma, 0.0)
-
+    infer = cli.grid_infer(model, scene_model, None, cli.DEFAULT_CHUNK)
     grid = mesh.evaluate_sigma(infer, mesh.scene_box(model.metadata, occupancy), resolution,
                                occupancy)
     return cli.calibrate_on_training_views(model, grid).threshold

@@ -42,7 +42,7 @@ from PIL import Image  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402  (scikit-image's dependency)
 
 from bench.common import machine, show_defaults, table  # noqa: E402
-from export import mesh  # noqa: E402
+from export import mesh, mesh_files  # noqa: E402
 from export.cli import calibrate_on_training_views  # noqa: E402
 from export.format.errors import UserError  # noqa: E402
 from export.format.occupancy import OccupancyGrid  # noqa: E402
@@ -285,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(line)
     if args.out:
-        mesh.write_mesh(args.out, first)
+        mesh_files.write_mesh(args.out, first)
     if args.data is None:
         return 0
 

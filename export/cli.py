@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from export.format.progress import progress_bar
 
-from export import mesh, threshold, warped
+from export import mesh, mesh_files, threshold, warped
 from export.format.conventions import to_data_frame, view_intrinsics
 from export.format.cli import (OneLineArgumentParser, int_at_least, non_negative_int,
                                positive_float, positive_int)
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     geometry = args.mesh is not None or args.points is not None
     if args.mesh is not None:
         mesh.require_scikit_image()
-        _check_output(args.mesh, mesh.MESH_SUFFIXES, "--mesh")
+        _check_output(args.mesh, mesh_files.MESH_SUFFIXES, "--mesh")
     if args.points is not None:
         _check_output(args.points, (".ply",), "--points")
     if args.check or geometry:  # a bad --provider fails before the export, not after it
@@ -235,7 +235,7 @@ def _write_mesh(args, model, source: str) -> None:
     min_component = (mesh.default_min_component(args.resolution) if args.min_component is None
                      else args.min_component)
 
-    infer = _grid_infer(model, scene_model, world_box, args.chunk)
+    infer = grid_infer(model, scene_model, world_box, args.chunk)
     bars = []  # made at the first call, when the number of points to evaluate is known
 
     def progress(done: int, total: int) -> None:
@@ -275,14 +275,14 @@ def _write_mesh(args, model, source: str) -> None:
         result, dropped = mesh.extract_mesh(infer, grid, sigma, min_component, args.chunk)
     if views and not args.keep_unseen:
         result = _drop_unseen(result, model.metadata, views, grid, sigma, source)
-    mesh.write_mesh(args.mesh, mesh.in_data_frame(result, frame))
+    mesh_files.write_mesh(args.mesh, mesh.in_data_frame(result, frame))
     size_mb = args.mesh.stat().st_size / 1e6
     print(f"threshold σ = {sigma:.4g}{auto}: {len(result.vertices):,} vertices, "
           f"{len(result.faces):,} faces, {dropped} floater(s) under {min_component} points "
           f"dropped -> {args.mesh} ({size_mb:.1f} MB) in {time.perf_counter() - start:.1f} s")
 
 
-def _grid_infer(model, scene_model: SceneModel, world_box: mesh.Box | None, chunk: int):
+def grid_infer(model, scene_model: SceneModel, world_box: mesh.Box | None, chunk: int):
     """The σ grid's infer(points, directions): the model's, and for a warped scene model σ per
     unit of its sample spacing (`SceneModel.sample_density`), 0 beyond the end of its space
     and, given a --box, outside it (the warped box's corners lie outside the asked one)."""
@@ -323,14 +323,19 @@ def _threshold(text: str) -> float | None:
     return None if text.strip().lower() == "auto" else positive_float(text)
 
 
+def _training_camera(metadata: dict, width: int) -> tuple[int, int, np.ndarray]:
+    """(h, w, K) of the training camera at most `width` wide (the aspect kept)."""
+    H, W = int(metadata["height"]), int(metadata["width"])
+    w = min(W, width)
+    h = max(1, round(H * w / W))
+    return h, w, view_intrinsics(np.asarray(metadata["intrinsics"], np.float64), (H, W), (h, w))
+
+
 def depth_views(metadata: dict, grid: mesh.SigmaGrid) -> list[warped.DepthView]:
     """Every training view of a warped scene model at most warped.CARVE_WIDTH wide, each pixel's
     depth where its ray turns opaque in the σ grid (`threshold.grid_surface_depths`): what
     `warped.seen_by_views` and `calibrate_on_depth_views` look through."""
-    H, W = int(metadata["height"]), int(metadata["width"])
-    w = min(W, warped.CARVE_WIDTH)
-    h = max(1, round(H * w / W))
-    K = view_intrinsics(np.asarray(metadata["intrinsics"], np.float64), (H, W), (h, w))
+    h, w, K = _training_camera(metadata, warped.CARVE_WIDTH)
     scene_model = SceneModel.from_dict(metadata.get("scene_model"))
     views = []
     for pose in progress_bar(metadata["poses"], desc="depth views", unit="view", disable=None):
@@ -373,10 +378,7 @@ def calibrate_on_training_views(model, grid: mesh.SigmaGrid) -> threshold.Calibr
     SURFACE_OPACITY) of CALIBRATION_VIEWS evenly spread training views, rendered headless at
     most CALIBRATION_WIDTH wide."""
     metadata = model.metadata
-    H, W = int(metadata["height"]), int(metadata["width"])
-    w = min(W, threshold.CALIBRATION_WIDTH)
-    h = max(1, round(H * w / W))
-    K = view_intrinsics(np.asarray(metadata["intrinsics"], np.float64), (H, W), (h, w))
+    h, w, K = _training_camera(metadata, threshold.CALIBRATION_WIDTH)
     poses = np.asarray(metadata["poses"], np.float64)
     views = np.unique(np.linspace(0, len(poses) - 1, threshold.CALIBRATION_VIEWS).round()
                       .astype(int))
@@ -421,7 +423,7 @@ def _write_points(args, model) -> None:
         raise UserError(f"{args.checkpoint}: no ray of the {len(metadata['poses'])} training "
                         f"views has opacity > {mesh.POINT_MIN_OPACITY}{beyond}: no points to "
                         "write")
-    mesh.write_points(args.points, to_data_frame(points, metadata["data_from_world"]), colors)
+    mesh_files.write_points(args.points, to_data_frame(points, metadata["data_from_world"]), colors)
     print(f"{len(points):,} points from {len(metadata['poses'])} views (opacity > "
           f"{mesh.POINT_MIN_OPACITY}) -> {args.points} ({args.points.stat().st_size / 1e6:.1f} MB)")
     if outside:

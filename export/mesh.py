@@ -1,5 +1,6 @@
-"""Geometry out of a scene model: a coloured mesh by marching cubes on σ, a coloured point cloud
-from rendered depth, and the PLY / OBJ files they go to — torch-free (numpy, scikit-image).
+"""Geometry out of a scene model: a coloured mesh by marching cubes on σ and a coloured point
+cloud from rendered depth — torch-free (numpy, scikit-image). The PLY / OBJ files they go to:
+`export.mesh_files`; a warped scene model's surface back in the world: `export.warped`.
 
 Mesh: σ is evaluated on a grid of points over a box (`evaluate_sigma`, through any
 `infer(points, directions) -> (rgb, sigma)`, e.g. an onnxruntime model's `run`), skipping the
@@ -30,7 +31,6 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -42,7 +42,7 @@ except ModuleNotFoundError as error:  # (require_scikit_image, called by nerf-ex
     filters = measure = None
 
 from export.format.conventions import from_data_frame, to_data_frame
-from export.format.errors import UserError, atomic_path
+from export.format.errors import UserError
 from export.format.metadata import IMAGE_KIND
 from export.format.occupancy import OccupancyGrid
 from export.format.scene_model import FORWARD, UNBOUNDED_GEOMETRY_EXTENT, SceneModel, contract
@@ -58,8 +58,6 @@ DEFAULT_MIN_COMPONENT_AT_256 = 1000
 default is the same volume, 1000 · (resolution/256)³ points."""
 POINT_MIN_OPACITY = 0.5
 """Rays whose rendered opacity is at most this give no point (`depth_points`)."""
-MESH_SUFFIXES = (".ply", ".obj")
-_ROWS_PER_WRITE = 1 << 17  # rows formatted per OBJ write: one C-level % per block, bounded memory
 
 
 @dataclass(frozen=True)
@@ -445,89 +443,3 @@ def default_points_box(metadata: dict) -> Box | None:
     if not SceneModel.from_dict(metadata.get("scene_model")).contracted:
         return None
     return Box(np.full(3, -UNBOUNDED_GEOMETRY_EXTENT), np.full(3, UNBOUNDED_GEOMETRY_EXTENT))
-
-
-# --- files -----------------------------------------------------------------------------------
-
-def _to_uint8(colors: np.ndarray) -> np.ndarray:
-    return np.round(np.clip(colors, 0.0, 1.0) * 255.0).astype(np.uint8)
-
-
-def _ply_header(vertices: int, faces: int | None, normals: bool, comment: str) -> bytes:
-    lines = ["ply", "format binary_little_endian 1.0", f"comment {comment}",
-             f"element vertex {vertices}", "property float x", "property float y",
-             "property float z"]
-    if normals:
-        lines += ["property float nx", "property float ny", "property float nz"]
-    lines += ["property uchar red", "property uchar green", "property uchar blue"]
-    if faces is not None:
-        lines += [f"element face {faces}", "property list uchar int vertex_indices"]
-    return ("\n".join(lines + ["end_header"]) + "\n").encode("ascii")
-
-
-def _write_ply(path: Path, points: np.ndarray, colors: np.ndarray, normals=None, faces=None,
-               comment: str = "nerf-onnx") -> None:
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if normals is not None:
-        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-    fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    rows = np.empty(len(points), dtype=np.dtype(fields))  # packed: no padding between fields
-    rows["x"], rows["y"], rows["z"] = np.asarray(points, np.float32).T
-    if normals is not None:
-        rows["nx"], rows["ny"], rows["nz"] = np.asarray(normals, np.float32).T
-    rows["red"], rows["green"], rows["blue"] = _to_uint8(colors).T
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(_ply_header(len(points), None if faces is None else len(faces),
-                            normals is not None, comment))
-        f.write(rows.tobytes())
-        if faces is not None:
-            face_rows = np.empty(len(faces), dtype=np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
-            face_rows["n"] = 3
-            face_rows["v"] = faces
-            f.write(face_rows.tobytes())
-
-
-def write_ply(path, mesh: Mesh) -> Path:
-    """Binary little-endian PLY: vertex x y z nx ny nz (float) red green blue (uchar), face
-    vertex_indices (uchar count, int indices). Written atomically."""
-    _write_ply(Path(path), mesh.vertices, mesh.colors, mesh.normals, mesh.faces,
-               comment="nerf-onnx mesh, world frame of the training data")
-    return Path(path)
-
-
-def _write_rows(f, template: str, values: np.ndarray) -> None:
-    """Format the rows of `values` [n, k] with `template` (one line, k fields) in blocks."""
-    for first in range(0, len(values), _ROWS_PER_WRITE):
-        block = values[first:first + _ROWS_PER_WRITE]
-        f.write((template * len(block)) % tuple(block.reshape(-1).tolist()))
-
-
-def write_obj(path, mesh: Mesh) -> Path:
-    """Wavefront OBJ: `v x y z r g b` (colours as 0..1 floats, the extension MeshLab, Blender and
-    trimesh read), `vn`, and `f a//a b//b c//c` (1-based). Written atomically."""
-    path = Path(path)
-    with atomic_path(path) as tmp, open(tmp, "w", encoding="ascii") as f:
-        f.write(f"# nerf-onnx mesh, world frame of the training data\n"
-                f"# {len(mesh.vertices)} vertices, {len(mesh.faces)} faces\n")
-        _write_rows(f, "v %.6f %.6f %.6f %.4f %.4f %.4f\n",
-                    np.concatenate((mesh.vertices, mesh.colors), axis=1).astype(np.float64))
-        _write_rows(f, "vn %.4f %.4f %.4f\n", mesh.normals.astype(np.float64))
-        one_based = (mesh.faces.astype(np.int64) + 1).repeat(2, axis=1)
-        _write_rows(f, "f %d//%d %d//%d %d//%d\n", one_based)
-    return path
-
-
-def write_mesh(path, mesh: Mesh) -> Path:
-    """`write_ply` or `write_obj` by the suffix of `path` (MESH_SUFFIXES)."""
-    suffix = Path(path).suffix.lower()
-    if suffix not in MESH_SUFFIXES:
-        raise UserError(f"{path}: a mesh is written as .ply or .obj, not {suffix or 'no suffix'}")
-    return write_ply(path, mesh) if suffix == ".ply" else write_obj(path, mesh)
-
-
-def write_points(path, points: np.ndarray, colors: np.ndarray) -> Path:
-    """Binary little-endian PLY point cloud: vertex x y z (float) red green blue (uchar).
-    points, colors: [n, 3]. Written atomically."""
-    _write_ply(Path(path), points, colors,
-               comment="nerf-onnx point cloud, world frame of the training data")
-    return Path(path)
