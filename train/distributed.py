@@ -27,7 +27,7 @@ from __future__ import annotations
 import datetime
 import os
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NoReturn
 
 import torch
 import torch.distributed as dist
@@ -96,6 +96,38 @@ def init(device: str, timeout: float = DEFAULT_TIMEOUT) -> tuple[World, str]:
 def shutdown(world: World) -> None:
     if dist.is_initialized():
         dist.destroy_process_group()
+
+
+def exit_worker(main: Callable[[], int | None]) -> NoReturn:
+    """Run a torchrun worker's `main` and leave the process without interpreter teardown.
+
+    Rank 1 of a two-rank launch aborted at its exit ("terminate called without an active
+    exception", SIGABRT) in 2 of 5 full CI runs of session 22 and in 2 launches of one CI run of
+    session 25, never in a run of the test alone: the main thread was already past its last
+    Python frame (faulthandler: "<no Python frame>", not the current thread), so a C++ thread of
+    torch's (the gloo/c10 pools that destroy_process_group has stopped) met the module and
+    static-object teardown. A worker has nothing to tear down once `main` has returned: its
+    outputs are closed files (rank 0 writes them before returning), so after Python's own exit
+    functions (atexit, weakref finalizers) and a flush of stdout/stderr it ends with os._exit,
+    and the exit code main returned (or SystemExit carried) is the process's. An exception
+    other than SystemExit takes Python's usual path: the traceback, exit code 1."""
+    import atexit
+    import sys
+
+    try:
+        code = main()
+    except SystemExit as stop:  # argparse's --help and usage errors, sys.exit in main
+        code = stop.code
+    if code is not None and not isinstance(code, int):  # SystemExit("message")
+        print(code, file=sys.stderr)
+        code = 1
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: nothing left to say there
+            pass
+    os._exit(code or 0)
 
 
 def _collective(world: World, what: str, run: Callable[[], None]) -> None:

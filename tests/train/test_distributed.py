@@ -51,14 +51,15 @@ def scene_file(tmp_path_factory) -> Path:
     return path
 
 
-STARTUP_ABORT = "terminate called without an active exception"
-"""What rank 1 of the resumed `--nproc 2` launch printed when it aborted (SIGABRT) ~3 s after
-the launch, in 2 of 5 full CI runs of session 22 and in none of 9 runs of this file alone; the
-cause is not found (the message is C++'s for a thread destroyed while it runs; none in 54 more
-launches of it alone, beside two busy loops, in session 23). A launch that dies so is run once
-more, and says so in a warning (pytest's summary shows it) with the first launch's stderr; the
-workers run with Python's faulthandler, so that it shows where each thread was when the abort
-came. Any other failure, or a second one, fails the test."""
+WORKER_ABORT = "terminate called without an active exception"
+"""What rank 1 of the resumed `--nproc 2` launch printed when it aborted (SIGABRT) at its exit,
+in 2 of 5 full CI runs of session 22 and on both launches of one in session 25, never in a run
+of this file alone (63 launches in sessions 22-23). The main thread was past its last Python
+frame: a C++ thread of torch's met the interpreter's teardown, which workers now skip
+(distributed.exit_worker). Should it come back, the launch is run once more, and says so in a
+warning (pytest's summary shows it) with the first launch's stderr; the workers run with Python's
+faulthandler, so that it shows where each thread was. Any other failure, or a second one, fails
+the test."""
 
 
 def nerf_train(*args, env=None, **kwargs) -> subprocess.CompletedProcess:
@@ -66,10 +67,10 @@ def nerf_train(*args, env=None, **kwargs) -> subprocess.CompletedProcess:
     env = {**(os.environ if env is None else env), "PYTHONFAULTHANDLER": "1"}
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120,
                           env=env, **kwargs)
-    if done.returncode != 0 and STARTUP_ABORT in done.stderr and "SIGABRT" in done.stderr:
+    if done.returncode != 0 and WORKER_ABORT in done.stderr and "SIGABRT" in done.stderr:
         # a warning, not a print: pytest -q shows it in its summary even when the retry passes
-        warnings.warn(f"a worker aborted at start-up ({STARTUP_ABORT!r}); launching once "
-                      f"more. Its stderr:\n{done.stderr[-6000:]}")
+        warnings.warn(f"a worker aborted ({WORKER_ABORT!r}); launching once more. "
+                      f"Its stderr:\n{done.stderr[-6000:]}")
         done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120,
                               env=env, **kwargs)
     return done
@@ -167,3 +168,36 @@ def test_outside_torchrun_everything_is_one_process(monkeypatch):
     monkeypatch.delenv("RANK", raising=False)
     assert distributed.init("cpu") == (SINGLE, "cpu")
     assert distributed._without_nproc(["a", "--nproc", "2", "--nproc=3", "b"]) == ["a", "b"]
+
+
+WORKER = """
+import atexit, sys
+from train import distributed
+
+class Teardown:
+    def __del__(self):  # runs when the interpreter clears this module's globals at its exit
+        print("teardown", flush=True)
+
+kept = Teardown()
+atexit.register(lambda: print("atexit"))
+
+def main():
+    print("buffered", end=" ")  # a pipe's stdout is block-buffered: exit_worker flushes it
+    {body}
+
+distributed.exit_worker(main)
+"""
+
+
+@pytest.mark.parametrize("body, code, stderr", [
+    ("return 3", 3, ""),
+    ("sys.exit(0)", 0, ""),  # argparse's --help
+    ("raise SystemExit('one line')", 1, "one line\n"),
+])
+def test_a_worker_exits_with_mains_code_after_atexit_and_without_interpreter_teardown(
+        body, code, stderr):
+    # the C++ teardown that aborted rank 1 (distributed.exit_worker) is not reproducible on
+    # demand; what stands for it here is Python's own: a module global's __del__
+    done = subprocess.run([sys.executable, "-c", WORKER.format(body=body)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stdout, done.stderr) == (code, "buffered atexit\n", stderr)
