@@ -1,1 +1,8 @@
 """nerf-onnx training side: the torch reference implementation of every formula."""
+
+import time
+
+IMPORTED_AT = time.perf_counter()
+"""When this process first imported the package: for a command (`nerf-train`, `python -m
+train`, a torchrun worker) the start of its imports, torch's ~2 s among them, which
+`--time-budget` counts (`train.cli.command_started`)."""

@@ -17,6 +17,7 @@ import argparse
 import inspect
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ from export.format.errors import (UserError, check_folder_writable, check_memory
                                  check_writable, cli_entry, ensure_dir)
 from export.format.posefile import poses_to_file_frame, write_posed_npz
 from export.format.scene_model import SceneModel
+import train
 from train.data import capture_kind, load_scene, save_course_npz
 from train.images import load_image
 from train.io import write_json
@@ -412,8 +414,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     if _MISSING is not None:
         raise needs_train_extra(_MISSING)
+    started_at = command_started(argv)
     args = build_parser().parse_args(argv)
     args.argv = sys.argv[1:] if argv is None else list(argv)  # what `--nproc` relaunches
+    args.started_at = started_at
     try:
         return args.run(args)
     except ValueError as error:  # config validation: a one-line message naming the option
@@ -422,6 +426,14 @@ def main(argv: list[str] | None = None) -> int:
         if error.name not in TRAIN_EXTRA:
             raise
         raise needs_train_extra(error.name) from None
+
+
+def command_started(argv: list[str] | None) -> float:
+    """perf_counter at the command's start, where `--time-budget` counts from: the process's
+    first import of the package for the command line itself (argv None: its imports take
+    ~2 s, 4 % of a one-minute budget), now for a call from Python (a test, a script) in a
+    process that may have run for hours."""
+    return train.IMPORTED_AT if argv is None else time.perf_counter()
 
 
 if __name__ == "__main__":

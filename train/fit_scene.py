@@ -149,6 +149,10 @@ ESTIMATE_AGE = 200
 evaluation) before a time budget stops on it: the occupancy grid, and so the cost of a render,
 shrinks as training goes on."""
 
+OUTPUTS_SECONDS = 1.0
+"""What `nerf-train scene` is expected to spend after training on its outputs beside the
+checkpoint (write_scene_outputs' figures: 0.6 s for fern at 504×378 on a 2-core EPYC): a time
+budget keeps it, as it keeps the last evaluation and the checkpoint written after it."""
 FINAL_EVAL_SHARE = 0.2
 """Under a time budget the run's last evaluation takes at most about this share of it: one
 expected to take longer (a large view of a field still in fog: 84 views of 1000×664 in 180 s
@@ -219,6 +223,9 @@ class _Run:
     """(mean, per-view) PSNR of the latest evaluation: what a checkpoint between them carries."""
     saved_at: float = 0.0
     """perf_counter of the latest checkpoint."""
+    save_seconds: float = 0.0
+    """How long the latest checkpoint took to write (fern's, with Adam's moments: 690 MB,
+    1.6 s): the run's last evaluation writes one more (`ending_cost`)."""
     empty_evaluations: int = 0
     """Evaluations in a row whose renders were all empty (COLLAPSE_EVALUATIONS)."""
     evaluation_seconds: float = 0.0
@@ -271,10 +278,16 @@ class _Run:
 
     def final_estimate(self, stride: int = 1) -> float:
         """Seconds the run's last evaluation (at `stride`) is expected to take: the latest
-        evaluation's, scaled to its pixels. A time budget stops training this much early, so
-        the run, its last evaluation included, ends within the budget."""
+        evaluation's, scaled to its pixels (with ESTIMATE_MARGIN). A time budget stops training
+        `ending_cost` early, so the run, its last evaluation included, ends within the budget."""
         seconds, share = self.last_evaluation
         return ESTIMATE_MARGIN * seconds * self.pixel_share(stride) / share if share > 0 else 0.0
+
+    def ending_cost(self, stride: int = 1) -> float:
+        """Seconds the run is expected to take once training stops: its last evaluation (at
+        `stride`), the checkpoint written with it, and the command's other outputs."""
+        outputs = 0.0 if self.out_dir is None else OUTPUTS_SECONDS
+        return self.final_estimate(stride) + self.save_seconds + outputs
 
     def final_stride(self, time_budget: float | None) -> int:
         """The stride of the run's last evaluation: 1 (every pixel) unless, under a time
@@ -295,7 +308,7 @@ class _Run:
         that a progress evaluation first brings up to date when it is older than ESTIMATE_AGE
         iterations."""
         final = self.final_stride(time_budget)
-        closing = time_budget is not None and now + self.final_estimate(final) >= time_budget
+        closing = time_budget is not None and now + self.ending_cost(final) >= time_budget
         return final, closing and iteration - self.estimated_at > ESTIMATE_AGE
 
     def may_evaluate(self, elapsed: float) -> bool:
@@ -330,7 +343,7 @@ class _Run:
                             f"(try a smaller --lr); training stopped, {self.kept()}")
         if self.checkpoint is None:
             return
-        seconds = self.elapsed()
+        seconds, started = self.elapsed(), time.perf_counter()
         mean, per_view = self.last
         save_checkpoint(self.checkpoint, kind=s.preset.kind, model=s.model,
                         render_config=self.render_config, iteration=iteration,
@@ -338,6 +351,7 @@ class _Run:
                         metrics=scene_metrics(mean, per_view, iteration, seconds, self.curve,
                                               self.time_curve))
         self.saved_at = time.perf_counter()
+        self.save_seconds = self.saved_at - started
 
     def kept(self) -> str:
         """Where the last good checkpoint is, for a message."""
@@ -395,7 +409,7 @@ def train_scene(
         mean, per_view, _ = run.evaluate(stride=None)  # its checkpoint proves the folder is
         run.record(0, mean, per_view)  # writable
     bar = _progress_bar(run, preset, time_budget, progress)
-    renders, iteration = [], run.start_iteration
+    renders, iteration, last = [], run.start_iteration, False
     with StopSignals() as stop:
         for iteration in range(run.start_iteration + 1, preset.iterations + 1):
             loss = step(state, iteration)
@@ -405,12 +419,12 @@ def train_scene(
             periodic = iteration % preset.eval_every == 0
             now = run.elapsed()
             final, stale = run.closing(now, iteration, time_budget)
-            elapsed, signum, periodic, final_cost, stale = distributed.from_main(
+            elapsed, signum, periodic, ending, stale = distributed.from_main(
                 world, now, stop.signum or 0, (periodic and run.may_evaluate(now)) or stale,
-                run.final_estimate(final), stale)
+                run.ending_cost(final), stale)
             stop.signum = int(signum) or None
             anneal_learning_rate(state, iteration, elapsed, time_budget)
-            out_of_time = (time_budget is not None and elapsed + final_cost >= time_budget
+            out_of_time = (time_budget is not None and elapsed + ending >= time_budget
                            and not stale)
             reached = False
             last = iteration == preset.iterations or out_of_time
@@ -427,8 +441,8 @@ def train_scene(
             if out_of_time or reached:
                 break
     bar.close()
+    mean, per_view, renders = _last_evaluation(run, renders, iteration, time_budget, main, last)
     seconds = run.elapsed()
-    mean, per_view, renders = _last_evaluation(run, renders, iteration, time_budget, main)
     state.model.eval()
     return SceneFitResult(model=state.model.cpu(), test_psnr=mean, per_view=per_view,
                           curve=run.curve, time_curve=run.time_curve, seconds=seconds,
@@ -437,14 +451,18 @@ def train_scene(
 
 
 def _last_evaluation(run: _Run, renders: list, iteration: int, time_budget: float | None,
-                     main: bool) -> tuple[float, list[float], list]:
-    """(mean, per-view PSNR, renders) the run reports: the loop's last evaluation's, or one
-    made now when the loop ended without one at the last evaluation's stride."""
+                     main: bool, ended: bool) -> tuple[float, list[float], list]:
+    """(mean, per-view PSNR, renders) the run reports: the loop's last evaluation's when it
+    `ended` on one, else one made now. (Comparing strides instead evaluated again whenever the
+    last evaluation's own cost moved `final_stride`: fern's one-minute budget spent 7 s after
+    its clock had stopped.)"""
     mean, per_view = run.last
-    final = run.final_stride(time_budget) if main else 1
-    if main and not renders:  # resumed at the end already: evaluate once for the report
+    if not main:
+        return mean, per_view, renders
+    final = run.final_stride(time_budget)
+    if not renders:  # resumed at the end already: evaluate once for the report
         mean, per_view, renders = run.evaluate(final)
-    elif main and run.last_stride != final:  # --target-psnr reached at a progress evaluation
+    elif not ended and run.last_stride != final:  # --target-psnr reached at a progress one
         mean, per_view, renders = run.evaluate(final)
         run.record(iteration, mean, per_view)
     return mean, per_view, renders

@@ -12,7 +12,6 @@ import argparse
 import dataclasses
 import shlex
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -194,7 +193,6 @@ def run_scene(args) -> int:
 
     Under torchrun (or --nproc N) each rank trains on its share of every ray batch and rank 0
     alone evaluates and writes (README, "More than one machine")."""
-    started = time.perf_counter()  # --time-budget counts loading the views too
     if args.nproc > 1 and not distributed.launched():
         return distributed.launch_local(args.nproc, args.argv)
     # the command's modules load when it runs (module docstring: ~1 s of matplotlib)
@@ -235,7 +233,7 @@ def run_scene(args) -> int:
                              resume=checkpoint if args.resume else None,
                              time_budget=args.time_budget, progress=not args.quiet,
                              checkpoint_every=args.checkpoint_every, world=world,
-                             started_at=started)
+                             started_at=args.started_at)  # cli.command_started: the imports count
     except TrainingInterrupted as stop:
         if not main:
             return stop.exit_code

@@ -219,3 +219,25 @@ def test_the_printed_resume_command_loads_the_scene_as_the_run_did(tmp_path):
     again = parser.parse_args(command[1:])
     for option in loading + ("out", "time_budget"):
         assert getattr(again, option) == getattr(args, option), option
+
+
+def test_a_time_budget_counts_the_command_s_imports(tmp_path, monkeypatch):
+    """The command line (main() without argv) counts --time-budget from the process's first
+    import of the package (torch's import is ~2 s, 4 % of a one-minute budget, and ran outside
+    it): a process 1000 s old by that clock has spent a 20 s budget before its first step, so
+    it trains one. A call from Python counts from the call (a test process may be hours old)."""
+    import time
+
+    import train
+    from train.cli import command_started
+
+    monkeypatch.setattr(train, "IMPORTED_AT", time.perf_counter() - 1000.0)
+    out = tmp_path / "run"
+    monkeypatch.setattr(sys, "argv", ["nerf-train", "scene", "procedural", "--size", "16",
+                                      "--samples", "8", "--width", "32", "--rays-per-batch",
+                                      "64", "--time-budget", "20", "--out", str(out), "--quiet"])
+    assert main() == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["iterations"] == 1 and metrics["seconds"] >= 1000.0, metrics["seconds"]
+    before = time.perf_counter()
+    assert before <= command_started(["scene"]) <= time.perf_counter()

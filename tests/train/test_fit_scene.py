@@ -1,3 +1,4 @@
+import itertools
 import json
 
 import pytest
@@ -100,17 +101,26 @@ def test_metrics_json_and_the_checkpoint_share_one_schema(scene32, tmp_path):
     assert [it for it, _ in on_disk["curve"]] == [0, 2] and len(on_disk["time_curve"]) == 2
 
 
-def fake_clock(monkeypatch, step: float, evaluation: float) -> None:
+def fake_clock(monkeypatch, step: float, evaluation, save: float = 0.0) -> None:
     """train.fit_scene on a fake clock: each training step takes `step` seconds, an
-    evaluation `evaluation` seconds × the share of the views' pixels it renders (1/stride²)."""
+    evaluation `evaluation` seconds (or the next of the costs it yields: a field whose fog
+    clears) × the share of the views' pixels it renders (1/stride²), writing a checkpoint
+    `save` seconds."""
     from train import fit_scene
 
     clock = {"now": 0.0}
     monkeypatch.setattr(fit_scene.time, "perf_counter", lambda: clock["now"])
     evaluate, choose_step = fit_scene.evaluate, fit_scene.choose_step
+    save_checkpoint = fit_scene.save_checkpoint
+
+    def timed_save(*args, **kwargs):
+        clock["now"] += save
+        return save_checkpoint(*args, **kwargs)
+
+    costs = itertools.repeat(evaluation) if isinstance(evaluation, float) else evaluation
 
     def timed_evaluate(*args, stride=1, **kwargs):
-        clock["now"] += evaluation / stride ** 2
+        clock["now"] += next(costs) / stride ** 2
         return evaluate(*args, stride=stride, **kwargs)
 
     def timed_step(preset):
@@ -123,6 +133,7 @@ def fake_clock(monkeypatch, step: float, evaluation: float) -> None:
 
     monkeypatch.setattr(fit_scene, "evaluate", timed_evaluate)
     monkeypatch.setattr(fit_scene, "choose_step", timed_step)
+    monkeypatch.setattr(fit_scene, "save_checkpoint", timed_save)
 
 
 def test_periodic_evaluations_stay_within_their_share_of_the_run(scene32, monkeypatch):
@@ -153,6 +164,22 @@ def test_a_time_budget_holds_the_last_evaluation(scene32, monkeypatch):
     assert 0.8 * 100.0 <= result.seconds <= 1.05 * 100.0, result.time_curve
 
 
+def test_a_time_budget_holds_the_last_checkpoint_and_the_outputs(scene32, monkeypatch,
+                                                                  tmp_path):
+    """Fake clock: a step takes 1 s, an evaluation 1 s, writing checkpoint.pt 10 s (fern's
+    690 MB took 1.6 s, its outputs 0.6 s: a one-minute budget ended 4 s over). The checkpoint
+    the last evaluation writes and the command's outputs after it (OUTPUTS_SECONDS) fit in the
+    budget too."""
+    from train import fit_scene
+
+    fake_clock(monkeypatch, step=1.0, evaluation=1.0, save=10.0)
+    preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8, rays_per_batch=64)
+    result = train_scene(scene32, preset, out_dir=tmp_path, time_budget=100.0, progress=False,
+                         checkpoint_every=1e9)
+    ended = result.seconds + fit_scene.OUTPUTS_SECONDS
+    assert 0.9 * 100.0 <= ended <= 1.02 * 100.0, result.time_curve
+
+
 def test_a_last_evaluation_too_dear_for_the_budget_scores_a_subset(scene32, monkeypatch):
     """Fake clock: a step takes 1 s, a full evaluation 90 s of a 100 s budget (a large view
     of a field still all fog). The run trained one step and spent the rest on its last
@@ -172,6 +199,23 @@ def test_a_last_evaluation_too_dear_for_the_budget_scores_a_subset(scene32, monk
     cheap = train_scene(scene32, small_preset(iterations=3, n_samples=8, rays_per_batch=64),
                         time_budget=10_000.0, progress=False)
     assert cheap.final_stride == 1  # a last evaluation that fits scores every pixel
+
+
+def test_the_last_evaluation_is_not_made_again_when_it_moves_the_stride(scene32, monkeypatch):
+    """Fake clock: the untrained model's evaluation costs 90 s a full view (fog), every later
+    one 10 s. The first sets the last evaluation's stride (3: FINAL_EVAL_SHARE of a 100 s
+    budget); that evaluation, cheap, brings the stride back to 1. It was then made again, at
+    stride 1, after the run's clock had stopped (fern's one-minute budget: 7 s over, unseen).
+    Now the run reports the evaluation it ended on, and its seconds count every evaluation."""
+    from train import fit_scene
+
+    fake_clock(monkeypatch, step=1.0, evaluation=itertools.chain([90.0], itertools.repeat(10.0)))
+    monkeypatch.setattr(fit_scene, "PROGRESS_PIXELS", 64)  # progress: every 4th pixel
+    preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8, rays_per_batch=64)
+    result = train_scene(scene32, preset, time_budget=100.0, progress=False)
+    assert [it for it, _ in result.curve].count(result.iteration) == 1, result.curve
+    assert result.final_stride == 3
+    assert result.time_curve[-1][0] <= result.seconds <= 1.05 * 100.0, result.time_curve
 
 
 def test_a_time_budget_counts_from_the_command_s_start(scene32, monkeypatch):
