@@ -301,15 +301,26 @@ class _Run:
             stride += 1
         return stride
 
-    def closing(self, now: float, iteration: int, time_budget: float | None
-                ) -> tuple[int, bool]:
-        """(the last evaluation's stride, whether to measure its cost again first). The
-        budget holds the last evaluation too: training stops that much early, by an estimate
-        that a progress evaluation first brings up to date when it is older than ESTIMATE_AGE
-        iterations."""
+    def closing(self, now: float, iteration: int, time_budget: float | None,
+                periodic: bool = False) -> tuple[int, bool, float]:
+        """(the last evaluation's stride, whether to measure its cost again first, the
+        seconds the run keeps for its end). The budget holds the last evaluation too: training
+        stops `ending_cost` early, by an estimate that a progress evaluation first brings up
+        to date when it is older than ESTIMATE_AGE iterations and cheaper than the last
+        evaluation. An evaluation before the last one, that re-measure or a `periodic` one
+        due now, is kept too: one due too late for both becomes the last. (A small view's
+        re-measure was the last evaluation over again, and a periodic one just before the end
+        went unreserved: the procedural scene's 60 and 120 s budgets ended 3.4 and 2.7 s
+        over on the run's clock.)"""
         final = self.final_stride(time_budget)
-        closing = time_budget is not None and now + self.ending_cost(final) >= time_budget
-        return final, closing and iteration - self.estimated_at > ESTIMATE_AGE
+        if time_budget is None:
+            return final, False, 0.0
+        progress = progress_stride(self.scene.H, self.scene.W)
+        remeasure = (iteration - self.estimated_at > ESTIMATE_AGE
+                     and self.pixel_share(progress) < self.pixel_share(final))
+        before = self.final_estimate(progress) if remeasure or periodic else 0.0
+        reserve = self.ending_cost(final) + before
+        return final, remeasure and now + reserve >= time_budget, reserve
 
     def may_evaluate(self, elapsed: float) -> bool:
         """Whether a periodic evaluation keeps evaluating within the preset's eval_share of
@@ -416,15 +427,14 @@ def train_scene(
             if not math.isfinite(loss):
                 raise UserError(f"the training loss became {loss} at iteration {iteration} "
                                 f"(try a smaller --lr); training stopped, {run.kept()}")
-            periodic = iteration % preset.eval_every == 0
             now = run.elapsed()
-            final, stale = run.closing(now, iteration, time_budget)
-            elapsed, signum, periodic, ending, stale = distributed.from_main(
-                world, now, stop.signum or 0, (periodic and run.may_evaluate(now)) or stale,
-                run.ending_cost(final), stale)
+            periodic = iteration % preset.eval_every == 0 and run.may_evaluate(now)
+            final, stale, reserve = run.closing(now, iteration, time_budget, periodic)
+            elapsed, signum, periodic, reserve, stale = distributed.from_main(
+                world, now, stop.signum or 0, periodic or stale, reserve, stale)
             stop.signum = int(signum) or None
             anneal_learning_rate(state, iteration, elapsed, time_budget)
-            out_of_time = (time_budget is not None and elapsed + ending >= time_budget
+            out_of_time = (time_budget is not None and elapsed + reserve >= time_budget
                            and not stale)
             reached = False
             last = iteration == preset.iterations or out_of_time

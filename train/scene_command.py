@@ -155,8 +155,9 @@ def _add_scene_data_arguments(p) -> None:
 def _add_scene_run_arguments(p) -> None:
     """`scene`'s options on the run: its budget, resuming, checkpoints, where and on what."""
     p.add_argument("--time-budget", type=positive_float, metavar="SECONDS",
-                   help="stop after this much wall time in all (evaluation included; with "
-                        "--resume it counts the earlier runs' seconds too)")
+                   help="the command's wall time in all: start-up, loading, every "
+                        "evaluation and the outputs included (with --resume it counts the "
+                        "earlier runs' seconds too)")
     p.add_argument("--resume", action="store_true",
                    help="continue from --out/checkpoint.pt with its preset, model and training "
                         "fields (options given again override them, with a note)")

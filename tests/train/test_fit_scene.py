@@ -218,6 +218,34 @@ def test_the_last_evaluation_is_not_made_again_when_it_moves_the_stride(scene32,
     assert result.time_curve[-1][0] <= result.seconds <= 1.05 * 100.0, result.time_curve
 
 
+def test_a_small_view_s_last_evaluation_is_not_made_twice(scene32, monkeypatch):
+    """Fake clock: the untrained model's evaluation costs 10 s, every later one 8 s, and the
+    estimate is re-measured after 10 iterations. A 32×32 view's progress evaluation scores
+    every pixel, as the last one does: re-measuring before the end was the last evaluation
+    over again, unreserved (the procedural scene's 60 s budget: 63.4 s on the run's clock).
+    The run now stops on the estimate it has and evaluates once."""
+    from train import fit_scene
+
+    fake_clock(monkeypatch, step=1.0, evaluation=itertools.chain([10.0], itertools.repeat(8.0)))
+    monkeypatch.setattr(fit_scene, "ESTIMATE_AGE", 10)
+    preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8, rays_per_batch=64)
+    result = train_scene(scene32, preset, time_budget=100.0, progress=False)
+    assert len(result.curve) == 2, result.time_curve  # the untrained model's, the last
+    assert 0.9 * 100.0 <= result.seconds <= 100.0, result.time_curve
+
+
+def test_a_periodic_evaluation_due_too_late_becomes_the_last(scene32, monkeypatch):
+    """Fake clock: a step takes 1 s, an evaluation 8 s, one due every 80 iterations. The
+    one due at iteration 80 (88 s of a 100 s budget) left room for the last evaluation but
+    not for itself as well: both ran (105 s; the procedural scene's 120 s budget: 2.7 s
+    over on the run's clock). It is made as the last one instead."""
+    fake_clock(monkeypatch, step=1.0, evaluation=8.0)
+    preset = small_preset(iterations=100_000, eval_every=80, n_samples=8, rays_per_batch=64)
+    result = train_scene(scene32, preset, time_budget=100.0, progress=False)
+    assert [it for it, _ in result.curve] == [0, 80], result.time_curve
+    assert 0.9 * 100.0 <= result.seconds <= 100.0, result.time_curve
+
+
 def test_a_time_budget_counts_from_the_command_s_start(scene32, monkeypatch):
     """Fake clock: a step takes 1 s, an evaluation 1 s. `started_at` 40 s before train_scene
     is called (loading the views, building the model: what `nerf-train scene` did first) is
