@@ -3,7 +3,7 @@
 command's wall time (process start to exit, as a person with a stopwatch sees it) beside the
 budget and the run's own clock (metrics.json "seconds").
 
-    python bench/bench_budget.py                                  # fern and procedural, 60/120/300 s
+    python bench/bench_budget.py                          # fern and procedural, 60/120/300 s
     python bench/bench_budget.py --scenes fern --budgets 60 \\
         --code new=. --code old=/tmp/old_worktree                 # the same runs on two checkouts
 

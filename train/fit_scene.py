@@ -318,7 +318,9 @@ class _Run:
         progress = progress_stride(self.scene.H, self.scene.W)
         remeasure = (iteration - self.estimated_at > ESTIMATE_AGE
                      and self.pixel_share(progress) < self.pixel_share(final))
-        before = self.final_estimate(progress) if remeasure or periodic else 0.0
+        before = 0.0  # an evaluation before the last, and the checkpoint it writes
+        if remeasure or periodic:
+            before = self.final_estimate(progress) + self.save_seconds
         reserve = self.ending_cost(final) + before
         return final, remeasure and now + reserve >= time_budget, reserve
 

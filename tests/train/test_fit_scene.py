@@ -246,6 +246,23 @@ def test_a_periodic_evaluation_due_too_late_becomes_the_last(scene32, monkeypatc
     assert 0.9 * 100.0 <= result.seconds <= 100.0, result.time_curve
 
 
+def test_the_checkpoint_of_an_evaluation_before_the_last_is_reserved(scene32, monkeypatch,
+                                                                      tmp_path):
+    """Fake clock, estimates without margin: a step 1 s, an evaluation 8 s, writing
+    checkpoint.pt (each evaluation does) 5 s. A periodic evaluation due at 74 s of a 100 s
+    budget leaves room for itself and the last evaluation, not for its checkpoint as well:
+    it becomes the last."""
+    from train import fit_scene
+
+    fake_clock(monkeypatch, step=1.0, evaluation=8.0, save=5.0)
+    monkeypatch.setattr(fit_scene, "ESTIMATE_MARGIN", 1.0)
+    preset = small_preset(iterations=100_000, eval_every=61, n_samples=8, rays_per_batch=64)
+    result = train_scene(scene32, preset, out_dir=tmp_path, time_budget=100.0, progress=False,
+                         checkpoint_every=1e9)
+    assert [it for it, _ in result.curve] == [0, 61], result.time_curve
+    assert result.seconds + fit_scene.OUTPUTS_SECONDS <= 100.0, result.time_curve
+
+
 def test_a_time_budget_counts_from_the_command_s_start(scene32, monkeypatch):
     """Fake clock: a step takes 1 s, an evaluation 1 s. `started_at` 40 s before train_scene
     is called (loading the views, building the model: what `nerf-train scene` did first) is
