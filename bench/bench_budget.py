@@ -18,15 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine, show_defaults, table  # noqa: E402
+from bench.common import machine, run_python, show_defaults, table  # noqa: E402
 
 SCENES = {
     "fern": [str(ROOT.parent / "shared" / "data" / "fern"), "--downscale", "8"],
@@ -71,12 +69,8 @@ def _run(scene: str, budget: float, label: str, code: Path, overwrite: bool) -> 
         if not overwrite:
             raise SystemExit(f"{out} exists (--overwrite to replace it)")
         shutil.rmtree(out)
-    command = [sys.executable, "-m", "train", "scene", *SCENES[scene], "--preset", "fast",
-               "--time-budget", f"{budget:g}", "--out", str(out), "--quiet"]
-    print(f"$ (cd {code} && {' '.join(command)})", flush=True)
-    start = time.perf_counter()
-    subprocess.run(command, cwd=code, check=True)
-    wall = time.perf_counter() - start
+    wall = run_python(["-m", "train", "scene", *SCENES[scene], "--preset", "fast",
+                       "--time-budget", f"{budget:g}", "--out", str(out), "--quiet"], cwd=code)
     metrics = json.loads((out / "metrics.json").read_text())
     return [scene, f"{budget:g}", label, metrics["iterations"], f"{metrics['seconds']:.1f}",
             f"{wall:.1f}", f"{100 * (wall / budget - 1):+.1f} %"]

@@ -41,11 +41,12 @@ def table(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-def run_python(args: list[str]) -> float:
-    """Run `python ARGS` in the repository (echoed first, failing loudly); its wall seconds."""
-    print("$", " ".join(args), flush=True)
+def run_python(args: list[str], cwd: Path = ROOT) -> float:
+    """Run `python ARGS` in the repository, or in the checkout `cwd` (echoed first, failing
+    loudly); its wall seconds."""
+    print("$", *([f"(cd {cwd})"] if cwd != ROOT else []), " ".join(args), flush=True)
     start = time.perf_counter()
-    subprocess.run([sys.executable, *args], check=True, cwd=ROOT)
+    subprocess.run([sys.executable, *args], check=True, cwd=cwd)
     return time.perf_counter() - start
 
 
