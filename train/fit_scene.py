@@ -72,6 +72,9 @@ class SceneFitResult:
     final_stride: int = 1
     """The last evaluation scored every final_stride-th pixel of each row and column
     (FINAL_EVAL_SHARE); 1: every pixel."""
+    first_step_at: float = 0.0
+    """The run's seconds when its first step began: loading, set-up and the untrained model's
+    evaluation (and the seconds of the runs it resumes) came before."""
 
 
 def scene_metrics(test_psnr: float, per_view: list[float], iterations: int, seconds: float,
@@ -153,6 +156,9 @@ OUTPUTS_SECONDS = 1.0
 """What `nerf-train scene` is expected to spend after training on its outputs beside the
 checkpoint (write_scene_outputs' figures: 0.6 s for fern at 504×378 on a 2-core EPYC): a time
 budget keeps it, as it keeps the last evaluation and the checkpoint written after it."""
+BUDGET_TOLERANCE = 0.05
+"""A time budget holds when the run ends at most this share over it (issue 26's goal); a run
+that ends later is said to (`nerf-train scene`), with the seconds before its first step."""
 FINAL_EVAL_SHARE = 0.2
 """Under a time budget the run's last evaluation takes at most about this share of it: one
 expected to take longer (a large view of a field still in fog: 84 views of 1000×664 in 180 s
@@ -422,7 +428,7 @@ def train_scene(
         mean, per_view, _ = run.evaluate(stride=None)  # its checkpoint proves the folder is
         run.record(0, mean, per_view)  # writable
     bar = _progress_bar(run, preset, time_budget, progress)
-    renders, iteration, last = [], run.start_iteration, False
+    renders, iteration, last, first_step_at = [], run.start_iteration, False, run.elapsed()
     with StopSignals() as stop:
         for iteration in range(run.start_iteration + 1, preset.iterations + 1):
             loss = step(state, iteration)
@@ -459,7 +465,7 @@ def train_scene(
     return SceneFitResult(model=state.model.cpu(), test_psnr=mean, per_view=per_view,
                           curve=run.curve, time_curve=run.time_curve, seconds=seconds,
                           iteration=iteration, test_renders=[_cpu(r) for r in renders],
-                          final_stride=run.last_stride)
+                          final_stride=run.last_stride, first_step_at=first_step_at)
 
 
 def _last_evaluation(run: _Run, renders: list, iteration: int, time_budget: float | None,

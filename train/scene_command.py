@@ -197,8 +197,8 @@ def run_scene(args) -> int:
     if args.nproc > 1 and not distributed.launched():
         return distributed.launch_local(args.nproc, args.argv)
     # the command's modules load when it runs (module docstring: ~1 s of matplotlib)
-    from train.fit_scene import (FINAL_EVAL_SHARE, check_grid_memory, check_split,
-                                 train_scene, write_scene_outputs)
+    from train.fit_scene import (check_grid_memory, check_split, train_scene,
+                                 write_scene_outputs)
     from train.stopping import TrainingInterrupted
 
     checkpoint = _check_run_folder(args)
@@ -246,15 +246,28 @@ def run_scene(args) -> int:
     if not main:
         return 0
     write_scene_outputs(result, scene, holdout, out, plot_poses=args.plot_poses)
+    _summary(result, args.time_budget, out)
+    return 0
+
+
+def _summary(result, time_budget: float | None, out) -> None:
+    """The run's last lines: its held-out PSNR, and notes where its last evaluation scored a
+    subset of the pixels or the run went over its time budget."""
+    from train.fit_scene import BUDGET_TOLERANCE, FINAL_EVAL_SHARE  # loaded by the run already
+
     views = ", ".join(f"{p:.2f}" for p in result.per_view)
-    print(f"held-out PSNR {result.test_psnr:.2f} dB (views: {views}) after {result.iteration} "
-          f"iterations, {result.seconds:.0f} s -> {out}")
+    steps = f"{result.iteration} iteration{'' if result.iteration == 1 else 's'}"
+    print(f"held-out PSNR {result.test_psnr:.2f} dB (views: {views}) after {steps}, "
+          f"{result.seconds:.0f} s -> {out}")
     if result.final_stride > 1:
         k = result.final_stride
         print(f"note: that PSNR (and test_view.png) is of one pixel in each {k}×{k} block: "
               f"every pixel was expected to take over {FINAL_EVAL_SHARE:.0%} of --time-budget; "
               f"nerf-train eval scores them all")
-    return 0
+    if time_budget is not None and result.seconds > (1 + BUDGET_TOLERANCE) * time_budget:
+        print(f"note: the run took {result.seconds:.0f} s, over its --time-budget of "
+              f"{time_budget:g} s; {result.first_step_at:.0f} s of it went before the first "
+              f"step (loading the views, building the model, scoring the untrained one)")
 
 
 def _scene_model_kind(scene) -> str:

@@ -221,11 +221,12 @@ def test_the_printed_resume_command_loads_the_scene_as_the_run_did(tmp_path):
         assert getattr(again, option) == getattr(args, option), option
 
 
-def test_a_time_budget_counts_the_command_s_imports(tmp_path, monkeypatch):
+def test_a_time_budget_counts_the_command_s_imports(tmp_path, monkeypatch, capsys):
     """The command line (main() without argv) counts --time-budget from the process's first
     import of the package (torch's import is ~2 s, 4 % of a one-minute budget, and ran outside
     it): a process 1000 s old by that clock has spent a 20 s budget before its first step, so
-    it trains one. A call from Python counts from the call (a test process may be hours old)."""
+    it trains one, and says the run went over its budget and why. A call from Python counts
+    from the call (a test process may be hours old)."""
     import time
 
     import train
@@ -239,5 +240,31 @@ def test_a_time_budget_counts_the_command_s_imports(tmp_path, monkeypatch):
     assert main() == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["iterations"] == 1 and metrics["seconds"] >= 1000.0, metrics["seconds"]
+    printed = capsys.readouterr().out
+    assert "after 1 iteration," in printed, printed
+    # the run says it went over, and where the time went (1000 s before its first step)
+    note = re.search(r"note: the run took (\d+) s, over its --time-budget of 20 s; (\d+) s of "
+                     r"it went before the first step", printed)
+    assert note is not None and int(note[2]) >= 1000 and int(note[1]) >= int(note[2]), printed
     before = time.perf_counter()
     assert before <= command_started(["scene"]) <= time.perf_counter()
+
+
+def test_a_run_within_its_budget_prints_no_over_budget_note(capsys):
+    """The over-budget note is for runs past BUDGET_TOLERANCE (5 %) over --time-budget only:
+    5 % over is within it, 6 % is not; no budget, no note."""
+    from types import SimpleNamespace
+
+    from train.scene_command import _summary
+
+    def printed(seconds, budget):
+        result = SimpleNamespace(per_view=[20.0], iteration=2, test_psnr=20.0, seconds=seconds,
+                                 final_stride=1, first_step_at=3.0)
+        _summary(result, budget, "RUN")
+        return capsys.readouterr().out
+
+    assert "after 2 iterations, 105 s -> RUN" in printed(105.0, 100.0)
+    assert "over its --time-budget" not in printed(105.0, 100.0)
+    assert "over its --time-budget" not in printed(1000.0, None)
+    assert ("note: the run took 106 s, over its --time-budget of 100 s; 3 s of it went before "
+            "the first step") in printed(106.0, 100.0)

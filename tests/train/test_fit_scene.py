@@ -266,12 +266,15 @@ def test_the_checkpoint_of_an_evaluation_before_the_last_is_reserved(scene32, mo
 def test_a_time_budget_counts_from_the_command_s_start(scene32, monkeypatch):
     """Fake clock: a step takes 1 s, an evaluation 1 s. `started_at` 40 s before train_scene
     is called (loading the views, building the model: what `nerf-train scene` did first) is
-    counted: a 100 s budget trains ~60 steps, and the run's seconds include the 40."""
+    counted: a 100 s budget trains ~60 steps, and the run's seconds include the 40, as do the
+    seconds it reports before its first step."""
     fake_clock(monkeypatch, step=1.0, evaluation=1.0)
     preset = small_preset(iterations=100_000, eval_every=100_000, n_samples=8, rays_per_batch=64)
     result = train_scene(scene32, preset, time_budget=100.0, progress=False, started_at=-40.0)
     assert 95.0 <= result.seconds <= 105.0, result.seconds
     assert 50 <= result.iteration <= 60, result.iteration
+    # the 40 s and the untrained model's 1 s evaluation came before the first step
+    assert result.first_step_at == pytest.approx(41.0, abs=1e-9), result.first_step_at
 
 
 def test_a_time_budget_s_bar_shows_the_budget_less_the_seconds_run(scene32, monkeypatch,
