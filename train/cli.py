@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import inspect
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -431,9 +432,15 @@ def main(argv: list[str] | None = None) -> int:
 def command_started(argv: list[str] | None) -> float:
     """perf_counter at the command's start, where `--time-budget` counts from: the process's
     first import of the package for the command line itself (argv None: its imports take
-    ~2 s, 4 % of a one-minute budget), now for a call from Python (a test, a script) in a
-    process that may have run for hours."""
-    return train.IMPORTED_AT if argv is None else time.perf_counter()
+    ~2 s, 4 % of a one-minute budget), or a `--nproc` worker's launcher's start
+    (train.LAUNCHED_AT, Unix time: torch's launcher and the workers' start-up took ~3 s); now
+    for a call from Python (a test, a script) in a process that may have run for hours."""
+    if argv is not None:
+        return time.perf_counter()
+    launched_at = os.environ.get(train.LAUNCHED_AT)
+    if launched_at is None:
+        return train.IMPORTED_AT
+    return time.perf_counter() - (time.time() - float(launched_at))
 
 
 if __name__ == "__main__":

@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import datetime
 import os
+import time
 from dataclasses import dataclass
 from typing import Callable, NoReturn
 
 import torch
 import torch.distributed as dist
 
+import train
 from export.format.errors import UserError
 
 DEFAULT_TIMEOUT = 120.0
@@ -219,14 +221,17 @@ def from_main(world: World, *values: float) -> list[float]:
     return message.tolist()
 
 
-def launch_local(nproc: int, argv: list[str]) -> int:
+def launch_local(nproc: int, argv: list[str], started_at: float) -> int:
     """Run `python -m train ARGV` as `nproc` local workers through torch's launcher
     (torch.distributed.run, standalone rendezvous on a free port); a failed worker becomes
-    one line naming its rank."""
+    one line naming its rank. The workers' clocks start at `started_at` (this process's
+    perf_counter when the command started), handed on as Unix time in train.LAUNCHED_AT."""
     # torch.distributed.run pulls in the elastic agent: only `--nproc` pays for it
     from torch.distributed import run as torchrun
     from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
 
+    before = os.environ.get(train.LAUNCHED_AT)
+    os.environ[train.LAUNCHED_AT] = repr(time.time() - (time.perf_counter() - started_at))
     try:
         torchrun.main(["--standalone", "--nnodes", "1", "--nproc-per-node", str(nproc),
                        "--module", "train", *_without_nproc(argv)])
@@ -235,6 +240,11 @@ def launch_local(nproc: int, argv: list[str]) -> int:
         how = (f"signal {failure.signal_name()}" if failure.exitcode < 0
                else f"exit code {failure.exitcode}")
         raise RankLost(f"worker rank {rank} of {nproc} failed ({how})") from None
+    finally:  # the workers' alone: a later command in this process counts from its own start
+        if before is None:
+            os.environ.pop(train.LAUNCHED_AT, None)
+        else:
+            os.environ[train.LAUNCHED_AT] = before
     return 0
 
 

@@ -195,7 +195,7 @@ def run_scene(args) -> int:
     Under torchrun (or --nproc N) each rank trains on its share of every ray batch and rank 0
     alone evaluates and writes (README, "More than one machine")."""
     if args.nproc > 1 and not distributed.launched():
-        return distributed.launch_local(args.nproc, args.argv)
+        return distributed.launch_local(args.nproc, args.argv, args.started_at)
     # the command's modules load when it runs (module docstring: ~1 s of matplotlib)
     from train.fit_scene import (check_grid_memory, check_split, train_scene,
                                  write_scene_outputs)

@@ -268,3 +268,19 @@ def test_a_run_within_its_budget_prints_no_over_budget_note(capsys):
     assert "over its --time-budget" not in printed(1000.0, None)
     assert ("note: the run took 106 s, over its --time-budget of 100 s; 3 s of it went before "
             "the first step") in printed(106.0, 100.0)
+
+
+def test_a_nproc_worker_counts_from_its_launcher_s_start(monkeypatch):
+    """A `--nproc` worker's command line counts --time-budget from the launcher's start, which
+    train.LAUNCHED_AT carries as Unix time (torch's launcher and the workers' own start-up ran
+    before their first import); without it, from the process's first import."""
+    import time
+
+    import train
+    from train.cli import command_started
+
+    monkeypatch.setenv(train.LAUNCHED_AT, repr(time.time() - 100.0))
+    assert time.perf_counter() - command_started(None) == pytest.approx(100.0, abs=0.5)
+    assert abs(command_started(["scene"]) - time.perf_counter()) < 0.5  # a call from Python
+    monkeypatch.delenv(train.LAUNCHED_AT)
+    assert command_started(None) == train.IMPORTED_AT

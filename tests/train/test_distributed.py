@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import train
 from train import distributed
 from train.checkpoint import build_model, load_checkpoint
 from train.data import load_scene, save_course_npz
@@ -162,6 +163,25 @@ def test_a_killed_rank_makes_the_other_exit_with_one_line_naming_it(scene_file, 
     errors = [line for line in stderr.splitlines() if "error:" in line]
     assert len(errors) == 1 and "rank 0 of 2: lost the other ranks" in errors[0], stderr[-2000:]
     assert load_checkpoint(tmp_path / "checkpoint.pt")["iteration"] >= 0  # still readable
+
+
+def test_the_launcher_hands_its_workers_the_command_s_start(monkeypatch):
+    """`--nproc N` sets train.LAUNCHED_AT, the command's start as Unix time, for its workers
+    alone: the environment is as it was once they are done."""
+    from torch.distributed import run as torchrun
+
+    seen = {}
+
+    def workers(argv):
+        seen["at"], seen["argv"] = float(os.environ[train.LAUNCHED_AT]), argv
+
+    monkeypatch.setattr(torchrun, "main", workers)
+    monkeypatch.delenv(train.LAUNCHED_AT, raising=False)
+    assert distributed.launch_local(2, ["scene", "x", "--nproc", "2"],
+                                    time.perf_counter() - 50.0) == 0
+    assert seen["at"] == pytest.approx(time.time() - 50.0, abs=0.5)
+    assert seen["argv"][-4:] == ["--module", "train", "scene", "x"]  # less its --nproc
+    assert train.LAUNCHED_AT not in os.environ
 
 
 def test_outside_torchrun_everything_is_one_process(monkeypatch):
