@@ -171,9 +171,17 @@ all. A PSNR over a regular subset of the pixels estimates the view's; rendering 
 view of a model whose occupancy grid is still full cost ~15-25 s, a large share of a budget."""
 
 
-def progress_stride(H: int, W: int) -> int:
-    """k: every k-th row and column of an H×W view keeps at most ~PROGRESS_PIXELS pixels."""
-    return max(1, math.ceil(math.sqrt(H * W / PROGRESS_PIXELS)))
+UNTRAINED_SHARE = 0.25
+"""... and the untrained model's evaluation, the curve's first point, this share of those: it
+gives the first estimate of what an evaluation costs (`final_estimate`), and at the progress
+curve's share it took 3.1 s of fern's one-minute budget before the first step (BENCHMARKS.md,
+"Session 28")."""
+
+
+def progress_stride(H: int, W: int, share: float = 1.0) -> int:
+    """k: every k-th row and column of an H×W view keeps at most ~`share` × PROGRESS_PIXELS
+    pixels."""
+    return max(1, math.ceil(math.sqrt(H * W / (share * PROGRESS_PIXELS))))
 
 
 def strided_camera(K, H: int, W: int, stride: int) -> tuple[np.ndarray, int, int, int]:
@@ -424,9 +432,12 @@ def train_scene(
     run = _start(scene, preset, out_dir, holdout, torch.device(device), resume, progress, world,
                  started_at)
     state, step = run.state, choose_step(preset)
-    if resume is None and main:  # the curve starts at the untrained model, so progress is visible;
-        mean, per_view, _ = run.evaluate(stride=None)  # its checkpoint proves the folder is
-        run.record(0, mean, per_view)  # writable
+    if resume is None and main:
+        # the curve starts at the untrained model, so progress is visible; its checkpoint
+        # proves the folder is writable
+        untrained = progress_stride(scene.H, scene.W, UNTRAINED_SHARE)
+        mean, per_view, _ = run.evaluate(stride=untrained)
+        run.record(0, mean, per_view)
     bar = _progress_bar(run, preset, time_budget, progress)
     renders, iteration, last, first_step_at = [], run.start_iteration, False, run.elapsed()
     with StopSignals() as stop:

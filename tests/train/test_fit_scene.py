@@ -296,6 +296,27 @@ def test_a_time_budget_s_bar_shows_the_budget_less_the_seconds_run(scene32, monk
         assert abs(100 - int(seconds) - (60 * int(minutes) + int(rest))) <= 1, shown
 
 
+def test_the_untrained_model_is_scored_on_a_quarter_of_the_progress_pixels(scene32,
+                                                                          monkeypatch):
+    """The curve's first point (and the first estimate of an evaluation's cost) scores
+    UNTRAINED_SHARE of the progress evaluations' pixels: on a 32×32 view with 256 progress
+    pixels (every 2nd row and column), every 4th; the periodic evaluation every 2nd, the last
+    every pixel."""
+    from train import fit_scene
+
+    strides, real = [], fit_scene.evaluate
+
+    def spy(*args, stride=1, **kwargs):
+        strides.append(stride)
+        return real(*args, stride=stride, **kwargs)
+
+    monkeypatch.setattr(fit_scene, "evaluate", spy)
+    monkeypatch.setattr(fit_scene, "PROGRESS_PIXELS", 256)
+    result = train_scene(scene32, small_preset(iterations=2, eval_every=1, n_samples=8,
+                                               rays_per_batch=64), progress=False)
+    assert strides == [4, 2, 1] and [it for it, _ in result.curve] == [0, 1, 2], strides
+
+
 def test_progress_evaluations_score_a_regular_subset_of_the_pixels():
     """strided_camera's view renders exactly every k-th pixel of the full view's rays."""
     from train.fit_scene import progress_stride, strided_camera
