@@ -4,8 +4,9 @@ trained model use (`FastField._features`), the same trilinear values as training
 
 A grid level [1, C, D, H, W] becomes tiles of its depth slices (`tile_grid`: what the ONNX
 file stores), then an atlas whose texels hold a slice and the next as 2C channels
-(`pair_atlas`: built once, by onnxruntime at load or cached by the field), looked up with one
-bilinear 2D GridSample a level and a lerp along z (`atlas_lookup`).
+(`pair_atlas`: built once, by onnxruntime at load; `build_atlas`, the same in one write, cached
+by the field), looked up with one bilinear 2D GridSample a level and a lerp along z
+(`atlas_lookup`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,31 @@ def pair_atlas(tiles: torch.Tensor, H: int) -> torch.Tensor:
     rows, width = tiles.shape[-2] - H, tiles.shape[-1]
     tiles = F.pad(tiles, (0, power_of_two(width) - width, 0, power_of_two(rows) - rows))
     return torch.cat((tiles[:, :, :-H], tiles[:, :, H:]), dim=1)
+
+
+def build_atlas(grid: torch.Tensor) -> torch.Tensor:
+    """`pair_atlas(tile_grid(grid), H)` to the bit, written straight into the atlas: a zeroed
+    [1, 2C, 2^a, 2^b] and each row of tiles copied in once, where the tiles, their padding and
+    the two halves' concatenation were three copies of a grid level's size and more (fern's
+    finest level, a 537 MB atlas: 1.6 s an evaluation, 0.5 s so; BENCHMARKS.md, "Session
+    28"). What a trained model's renders in torch look the grids up through (`FastField`);
+    the exported graph keeps pair_atlas, ops onnxruntime folds at load."""
+    C, D, H, W = grid.shape[1:]
+    down, across = atlas_tiles((D, H, W))
+    _, rows, width = atlas_shape((D, H, W), C)
+    atlas = grid.new_zeros(1, 2 * C, rows, width)
+    # channels 0…C−1: tile rows 0 … down (tile_grid's, as far as the atlas holds them);
+    # C…2C−1: rows 1 … down, the slice after each tile
+    for half, first, count in ((0, 0, down + 1), (1, 1, down)):
+        for r in range(count):
+            height = min(H, rows - r * H)
+            if height <= 0:
+                break
+            index = torch.tensor([min(j * down + first + r, D - 1) for j in range(across)])
+            tiles = grid[0, :, index, :height].permute(0, 2, 1, 3)  # [C, height, across, W]
+            atlas[0, half * C:(half + 1) * C, r * H:r * H + height, :across * W] \
+                .unflatten(2, (across, W)).copy_(tiles)
+    return atlas
 
 
 def atlas_lookup(x: torch.Tensor, atlases, shapes) -> torch.Tensor:

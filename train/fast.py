@@ -29,7 +29,7 @@ from torch import nn
 from export.format.atlas import grid_shape
 from export.format.conventions import LAST_DELTA
 from export.format.scene_model import SceneModel
-from train.atlas import atlas_lookup, pair_atlas, tile_grid
+from train.atlas import atlas_lookup, build_atlas, pair_atlas, tile_grid
 from train.encoding import encoded_dim, positional_encoding
 from train.rendering import RenderResult
 from train.scene_model import sample_along_rays
@@ -172,12 +172,11 @@ class FastField(nn.Module):
         return lookup(x, tuple(self.grids))
 
     def _atlases(self) -> list[torch.Tensor]:
-        """The grids' atlases (`pair_atlas`), built once for the grids' current values."""
+        """The grids' atlases (`build_atlas`), built once for the grids' current values."""
         key = tuple((g.data_ptr(), g._version) for g in self.grids)
         if self._atlas_cache is None or self._atlas_cache[0] != key:
             self._atlas_cache = None  # free the old atlases before building the new
-            self._atlas_cache = (key, [pair_atlas(tile_grid(g.detach()), g.shape[-2])
-                                       for g in self.grids])
+            self._atlas_cache = (key, [build_atlas(g.detach()) for g in self.grids])
         return self._atlas_cache[1]
 
     def store_tiles_for_export(self) -> None:

@@ -1,7 +1,8 @@
 import numpy as np
+import pytest
 import torch
 
-from train.atlas import atlas_lookup, atlas_tiles, pair_atlas, tile_grid
+from train.atlas import atlas_lookup, atlas_tiles, build_atlas, pair_atlas, tile_grid
 from train.data import load_scene
 from train.fast import SCATTER_CELLS_PER_POINT, FastConfig, FastField, render_rays
 from train.fit_scene import train_scene
@@ -173,6 +174,18 @@ def test_the_atlas_holds_each_slice_and_the_next_in_one_tile():
         tile = atlas[0, :, row * 3:(row + 1) * 3, column * 5:(column + 1) * 5]
         torch.testing.assert_close(tile[:2], grid[0, :, k], atol=0, rtol=0)
         torch.testing.assert_close(tile[2:], grid[0, :, k + 1], atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("shape", [(7, 3, 5), (2, 5, 7), (3, 9, 4), (17, 3, 100), (1, 4, 4),
+                                   (16, 16, 16), (30, 40, 60)])
+def test_build_atlas_writes_pair_atlas_of_tile_grid_to_the_bit(shape):
+    """build_atlas (a trained field's renders) is pair_atlas(tile_grid(grid)) (the exported
+    graph's), texel for texel: the padding's zeros, the tiles, and the part of the row of tiles
+    after the last pair that the atlas' power-of-two height keeps ((2, 5, 7): 3 of its 5
+    rows)."""
+    grid = torch.randn(1, 3, *shape, generator=torch.Generator().manual_seed(sum(shape)))
+    expected = pair_atlas(tile_grid(grid), shape[1])
+    torch.testing.assert_close(build_atlas(grid), expected, atol=0, rtol=0)
 
 
 def test_the_atlas_lookup_equals_the_3d_lookup():
