@@ -42,10 +42,10 @@ def pair_atlas(tiles: torch.Tensor, H: int) -> torch.Tensor:
 def build_atlas(grid: torch.Tensor) -> torch.Tensor:
     """`pair_atlas(tile_grid(grid), H)` to the bit, written straight into the atlas: a zeroed
     [1, 2C, 2^a, 2^b] and each row of tiles copied in once, where the tiles, their padding and
-    the two halves' concatenation were three copies of a grid level's size and more (fern's
-    finest level, a 537 MB atlas: 1.6 s an evaluation, 0.5 s so; BENCHMARKS.md, "Session
-    28"). What a trained model's renders in torch look the grids up through (`FastField`);
-    the exported graph keeps pair_atlas, ops onnxruntime folds at load."""
+    the two halves' concatenation were three copies of a grid level's size and more, a fixed
+    cost of every evaluation (`bench/bench_atlas.py`, BENCHMARKS.md "Session 28"). What a
+    trained model's renders in torch look the grids up through (`FastField`); the exported
+    graph keeps pair_atlas, ops onnxruntime folds at load."""
     C, D, H, W = grid.shape[1:]
     down, across = atlas_tiles((D, H, W))
     _, rows, width = atlas_shape((D, H, W), C)

@@ -433,8 +433,9 @@ def command_started(argv: list[str] | None) -> float:
     """perf_counter at the command's start, where `--time-budget` counts from: the process's
     first import of the package for the command line itself (argv None: its imports take
     ~2 s, 4 % of a one-minute budget), or a `--nproc` worker's launcher's start
-    (train.LAUNCHED_AT, Unix time: torch's launcher and the workers' start-up took ~3 s); now
-    for a call from Python (a test, a script) in a process that may have run for hours."""
+    (train.LAUNCHED_AT, Unix time: torch's launcher and the workers' own start-up come before
+    their first import); now for a call from Python (a test, a script) in a process that may
+    have run for hours."""
     if argv is not None:
         return time.perf_counter()
     launched_at = os.environ.get(train.LAUNCHED_AT)

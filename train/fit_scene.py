@@ -174,8 +174,8 @@ view of a model whose occupancy grid is still full cost ~15-25 s, a large share 
 UNTRAINED_SHARE = 0.25
 """... and the untrained model's evaluation, the curve's first point, this share of those: it
 gives the first estimate of what an evaluation costs (`final_estimate`), and at the progress
-curve's share it took 3.1 s of fern's one-minute budget before the first step (BENCHMARKS.md,
-"Session 28")."""
+curve's share it was a large part of a short budget's seconds before the first step
+(BENCHMARKS.md, "Session 28")."""
 
 
 def progress_stride(H: int, W: int, share: float = 1.0) -> int:

@@ -246,13 +246,14 @@ def run_scene(args) -> int:
     if not main:
         return 0
     write_scene_outputs(result, scene, holdout, out, plot_poses=args.plot_poses)
-    _summary(result, args.time_budget, out)
+    _summary(result, args.time_budget, out, resumed=bool(args.resume))
     return 0
 
 
-def _summary(result, time_budget: float | None, out) -> None:
+def _summary(result, time_budget: float | None, out, resumed: bool = False) -> None:
     """The run's last lines: its held-out PSNR, and notes where its last evaluation scored a
-    subset of the pixels or the run went over its time budget."""
+    subset of the pixels or the run went over its time budget (`resumed`: the seconds before
+    its first step are the earlier runs' too)."""
     from train.fit_scene import BUDGET_TOLERANCE, FINAL_EVAL_SHARE  # loaded by the run already
 
     views = ", ".join(f"{p:.2f}" for p in result.per_view)
@@ -265,9 +266,11 @@ def _summary(result, time_budget: float | None, out) -> None:
               f"every pixel was expected to take over {FINAL_EVAL_SHARE:.0%} of --time-budget; "
               f"nerf-train eval scores them all")
     if time_budget is not None and result.seconds > (1 + BUDGET_TOLERANCE) * time_budget:
+        before = ("the runs it resumes, loading the views and the checkpoint" if resumed
+                  else "loading the views, building the model, scoring the untrained one")
         print(f"note: the run took {result.seconds:.0f} s, over its --time-budget of "
               f"{time_budget:g} s; {result.first_step_at:.0f} s of it went before the first "
-              f"step (loading the views, building the model, scoring the untrained one)")
+              f"step ({before})")
 
 
 def _scene_model_kind(scene) -> str:

@@ -250,9 +250,10 @@ def test_a_time_budget_counts_the_command_s_imports(tmp_path, monkeypatch, capsy
     assert before <= command_started(["scene"]) <= time.perf_counter()
 
 
-def test_a_run_within_its_budget_prints_no_over_budget_note(capsys):
+def test_the_over_budget_note_is_for_runs_past_the_tolerance(capsys):
     """The over-budget note is for runs past BUDGET_TOLERANCE (5 %) over --time-budget only:
-    5 % over is within it, 6 % is not; no budget, no note."""
+    5 % over is within it, 6 % is not; no budget, no note. A resumed run's seconds before its
+    first step are the earlier runs' too, and the note says so."""
     from types import SimpleNamespace
 
     from train.scene_command import _summary
@@ -267,7 +268,12 @@ def test_a_run_within_its_budget_prints_no_over_budget_note(capsys):
     assert "over its --time-budget" not in printed(105.0, 100.0)
     assert "over its --time-budget" not in printed(1000.0, None)
     assert ("note: the run took 106 s, over its --time-budget of 100 s; 3 s of it went before "
-            "the first step") in printed(106.0, 100.0)
+            "the first step (loading the views") in printed(106.0, 100.0)
+    result = SimpleNamespace(per_view=[20.0], iteration=1, test_psnr=20.0, seconds=106.0,
+                             final_stride=1, first_step_at=90.0)
+    _summary(result, 100.0, "RUN", resumed=True)
+    assert "90 s of it went before the first step (the runs it resumes" in \
+        capsys.readouterr().out
 
 
 def test_a_nproc_worker_counts_from_its_launcher_s_start(monkeypatch):
