@@ -19,6 +19,7 @@ evaluation of an untrained model scores every sample (its occupancy grid is full
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import subprocess
 import sys
@@ -31,6 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.common import machine, show_defaults, table  # noqa: E402
+from export.format.atlas import atlas_shape  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "fern"
 
@@ -80,7 +82,7 @@ def main() -> int:
     for level, grid in enumerate(grids):
         before, now = (statistics.median(times[level, name]) for name in ways)
         D, H, W = grid.shape[-3:]
-        atlas_mb = build_atlas(grid).numel() * 4 / 2**20
+        atlas_mb = math.prod(atlas_shape((D, H, W), grid.shape[1])) * 4 / 2**20
         rows.append([level, f"{W}×{H}×{D}", round(atlas_mb, 1), round(1e3 * before, 1),
                      round(1e3 * now, 1), round(before / now, 2)])
     total = [sum(statistics.median(times[level, name]) for level in range(len(grids)))

@@ -5,7 +5,7 @@ around it, small helpers resume a run and evaluate on the held-out views (the op
 its learning-rate schedule: `train.optim`). `scene_metrics` is the one place the metrics
 (metrics.json, checkpoint.pt) are built.
 
-Length (~715 lines): the loop itself reads in one screen; the rest is the run's state (`_Run`:
+Length (~730 lines): the loop itself reads in one screen; the rest is the run's state (`_Run`:
 budget, held-out evaluations, checkpoints, its clock), the model a scene gets (`make_model`,
 with the memory its grids will need: `check_grid_memory`) and the outputs. `_Run` with the
 evaluation helpers is the piece to move to a module of its own; not done yet because its
