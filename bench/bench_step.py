@@ -10,7 +10,10 @@ features taken back).
     python bench/bench_step.py --checkpoint RUN/checkpoint.pt --rays 1024,2048,4096
 
 With --rays, the current lookup at each batch size instead (rays a step, and what a larger
-batch buys in rays a second: the grids' Adam costs per step, not per ray).
+batch buys in rays a second: the grids' Adam costs per step, not per ray). With --backward,
+the lookup's backward three ways (session 29): a coarse level's gradient through autograd (its
+lookup run again) and every fine grid's gradient a fresh zero grid each step (before); the
+coarse backward op called directly; that and the fine grids' buffers kept (`GridGradients`).
 
 The two alternate, --steps each, --repeats times (these machines drift: a ratio inside one
 run is what to read). A fresh model first trains --warmup steps so that the occupancy grid
@@ -53,6 +56,8 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=3, help="measurements of each variant")
     p.add_argument("--rays", default=None,
                    help="comma-separated rays a step: compare batch sizes instead of lookups")
+    p.add_argument("--backward", action="store_true",
+                   help="compare the lookup's backward (session 29) instead of lookups")
     args = show_defaults(p).parse_args()
     if not args.data.exists():
         print(f"{args.data}: not found (pass --data)", file=sys.stderr)
@@ -77,6 +82,8 @@ def main() -> int:
     if args.rays:
         header, rows = compare_batches(step, state, iteration, args,
                                        [int(r) for r in args.rays.split(",")])
+    elif args.backward:
+        header, rows = compare_backward(step, state, iteration, args)
     else:
         header, rows = compare_lookups(step, state, iteration, args)
     print(f"{scene.name}: {scene.W}×{scene.H}, {kind}, occupied "
@@ -101,6 +108,38 @@ def compare_lookups(step, state, iteration: int, args) -> tuple[list, list]:
     base = statistics.median(times["grid_sample autograd (before)"])
     rows = [[name, *_ms(t), round(base / statistics.median(t), 2)] for name, t in times.items()]
     return ["lookup", "ms a step (median)", "best", "speed-up"], rows
+
+
+def autograd_dense_grid_grad(x, grid, upstream):
+    """The coarse levels' gradient before session 29: autograd over the lookup run again."""
+    from train.fast import FastField
+    with torch.enable_grad():
+        leaf = grid.detach().requires_grad_()
+        return torch.autograd.grad(FastField._lookup(x, (leaf,)), leaf, upstream)[0]
+
+
+def compare_backward(step, state, iteration: int, args) -> tuple[list, list]:
+    """(header, rows): the lookup's backward before session 29 and its two savings."""
+    import train.fast as fast
+
+    direct, kept = fast._dense_grid_grad, state.model.grid_gradients
+
+    def use(dense, gradients):
+        def apply():
+            fast._dense_grid_grad = dense
+            state.model.grid_gradients = gradients
+        return apply
+
+    settings = {"before: autograd coarse, fresh fine": use(autograd_dense_grid_grad, None),
+                "direct coarse backward": use(direct, None),
+                "direct + fine buffers kept (now)": use(direct, kept)}
+    try:
+        times = alternate(step, state, iteration, settings, args.steps, args.repeats)
+    finally:
+        use(direct, kept)()
+    base = statistics.median(times["before: autograd coarse, fresh fine"])
+    rows = [[name, *_ms(t), round(base / statistics.median(t), 3)] for name, t in times.items()]
+    return ["backward", "ms a step (median)", "best", "speed-up"], rows
 
 
 def compare_batches(step, state, iteration: int, args, batches: list[int]

@@ -136,6 +136,9 @@ class FastField(nn.Module):
         self.register_buffer("occupancy_density", torch.zeros(G, G, G))
         self.register_buffer("occupancy", torch.ones(G, G, G, dtype=torch.bool))
         self._atlas_cache = None  # (the grids' identity and version, their atlases)
+        self.grid_gradients: GridGradients | None = None
+        """The fine grids' gradient buffers kept between steps (training sets it:
+        `train.steps.make_state`); None: each backward returns a fresh gradient."""
         self.lookup = "atlas"
         """How a trained model looks its grids up (the exported graph and eval renders):
         "atlas" (`train.atlas`, ~25 % faster in onnxruntime, its atlases ~2.5× the grids'
@@ -168,7 +171,7 @@ class FastField(nn.Module):
         lookup = self._lookup if known is None else (lambda x, grids: known)
         if torch.is_grad_enabled() and not x.requires_grad and self.grids[0].requires_grad \
                 and not torch.compiler.is_exporting():
-            return _GridLookup.apply(x, lookup, *self.grids)
+            return _GridLookup.apply(x, lookup, self.grid_gradients, *self.grids)
         return lookup(x, tuple(self.grids))
 
     def _atlases(self) -> list[torch.Tensor]:
@@ -196,20 +199,15 @@ class FastField(nn.Module):
         self._atlas_cache = None  # training changes the grids: drop the atlases' memory
         return super().train(mode)
 
-    def __getstate__(self):  # copies (the export's) and pickles rebuild the atlases
-        return {**self.__dict__, "_atlas_cache": None}
+    def __getstate__(self):  # copies (the export's) and pickles rebuild the atlases and
+        return {**self.__dict__, "_atlas_cache": None, "grid_gradients": None}  # buffers
 
     @staticmethod
     def _lookup(x: torch.Tensor, grids) -> torch.Tensor:
         """[n, features · levels]: every grid's trilinear features at x [n, 3] in [-1, 1]³."""
         n = x.shape[0]
-        # torch's CPU 3D grid_sample parallelises over the batch only: split the points into
-        # one batch entry per thread (the grid is expanded, not copied). Export keeps batch 1.
-        parts = 1 if torch.compiler.is_exporting() else \
-            max(1, min(torch.get_num_threads(), n // 8192))
-        if parts > 1 and n % parts:
-            x = F.pad(x, (0, 0, 0, parts - n % parts))
-        grid = x.reshape(parts, -1, 1, 1, 3)  # grid_sample wants [N, D, H, W, 3] positions
+        grid = _per_thread(x)
+        parts = grid.shape[0]
         feats = [F.grid_sample(g.expand(parts, -1, -1, -1, -1), grid, mode="bilinear",
                                padding_mode="border", align_corners=True)
                  .transpose(0, 1).reshape(g.shape[1], -1) for g in grids]
@@ -316,6 +314,32 @@ class FastField(nn.Module):
         return float(self.occupancy.float().mean())
 
 
+def _per_thread(x: torch.Tensor) -> torch.Tensor:
+    """[parts, n / parts, 1, 1, 3]: points x [n, 3] as grid_sample's positions, one batch entry
+    a thread (torch's CPU 3D grid_sample parallelises over the batch only; the grid is
+    expanded, not copied), padded to a multiple of the parts. Export keeps batch 1."""
+    n = x.shape[0]
+    parts = 1 if torch.compiler.is_exporting() else \
+        max(1, min(torch.get_num_threads(), n // 8192))
+    if parts > 1 and n % parts:
+        x = F.pad(x, (0, 0, 0, parts - n % parts))
+    return x.reshape(parts, -1, 1, 1, 3)
+
+
+def _dense_grid_grad(x: torch.Tensor, grid: torch.Tensor, upstream: torch.Tensor) -> torch.Tensor:
+    """The gradient of `FastField._lookup(x, (grid,))` for the upstream gradient [n, features]:
+    grid_sample's own backward op, called without autograd recomputing the forward lookup
+    first (that cost as much as the backward again)."""
+    positions = _per_thread(x)
+    parts, m = positions.shape[:2]
+    features = grid.shape[1]
+    outgoing = F.pad(upstream, (0, 0, 0, parts * m - upstream.shape[0]))
+    outgoing = outgoing.reshape(parts, m, features).permute(0, 2, 1)[..., None, None]
+    grad, _ = torch.ops.aten.grid_sampler_3d_backward(
+        outgoing, grid.expand(parts, -1, -1, -1, -1), positions, 0, 1, True, [True, False])
+    return grad.sum(dim=0, keepdim=True)  # (interpolation 0: bilinear; padding 1: border)
+
+
 def corner_weights(x: torch.Tensor, shape) -> tuple[torch.Tensor, torch.Tensor]:
     """(index [n, 8] into the D·H·W cells of a grid of `shape` (D, H, W), weight [n, 8]): the
     corners grid_sample's trilinear lookup (align_corners, border padding; x → W, y → H,
@@ -352,31 +376,79 @@ class _GridLookup(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x, lookup, *grids):
+    def forward(ctx, x, lookup, gradients, *grids):
         ctx.save_for_backward(x, *grids)
+        ctx.gradients = gradients
         return lookup(x, grids)
 
     @staticmethod
     def backward(ctx, grad):
         x, *grids = ctx.saved_tensors
         grads, column = [], 0
-        for grid in grids:
+        for level, grid in enumerate(grids):
             features, shape = grid.shape[1], grid.shape[-3:]
             upstream = grad[:, column:column + features]
             column += features
             if shape.numel() < SCATTER_CELLS_PER_POINT * x.shape[0]:
-                with torch.enable_grad():
-                    leaf = grid.detach().requires_grad_()
-                    grads.append(torch.autograd.grad(FastField._lookup(x, (leaf,)), leaf,
-                                                     upstream)[0])
+                grads.append(_dense_grid_grad(x, grid, upstream))
                 continue
             index, weight = corner_weights(x, shape)
             index = index.reshape(-1)
-            grid_grad = torch.zeros(features, shape.numel(), dtype=grad.dtype, device=grad.device)
+            kept = None if ctx.gradients is None else ctx.gradients.buffer(level, index)
+            grid_grad = kept if kept is not None else \
+                torch.zeros(features, shape.numel(), dtype=grad.dtype, device=grad.device)
             for f in range(features):
-                grid_grad[f].scatter_add_(0, index, (weight * upstream[:, f, None]).reshape(-1))
-            grads.append(grid_grad.reshape(grid.shape))
-        return (None, None, *grads)
+                grid_grad[f].scatter_add_(0, index, (weight * upstream[:, f, None]).reshape(-1)
+                                          .to(grid_grad.dtype))
+            if kept is None:
+                grads.append(grid_grad.reshape(grid.shape))
+            else:  # written into the grid's .grad already
+                ctx.gradients.written(level)
+                grads.append(None)
+        return (None, None, None, *grads)
+
+
+class GridGradients:
+    """The fine grids' gradients in training, written into buffers kept from step to step:
+    a buffer is zero except at the cells the last step's scatter wrote, which the next
+    backward clears (`index_fill_`, per point) instead of writing a whole zero grid again
+    (fern's finest level, 47 M entries: 13 ms of a ~150 ms step; BENCHMARKS.md, "Session 29").
+
+    `buffer` makes it the grid's `.grad` itself (the lookup's backward returns None for that
+    grid), so only `Tensor.backward` sees it, not `torch.autograd.grad`: training alone sets
+    a field's `grid_gradients`. A buffer that anything else wrote since (a gradient
+    accumulated into it, the ranks' all-reduce) has another version: it is zeroed whole, as
+    before; a grid whose `.grad` holds another tensor gets its gradient the usual way."""
+
+    def __init__(self, grids):
+        self.grids = grids  # the field's ParameterList
+        self.kept: dict[int, tuple[torch.Tensor, int | None, torch.Tensor]] = {}
+        """level: (buffer [features, cells], its version once written, the cells written)"""
+
+    def buffer(self, level: int, index: torch.Tensor) -> torch.Tensor | None:
+        """The buffer [features, cells] that `index`'s cells are about to be scattered into,
+        now the grid's `.grad`: zero but for this backward's earlier writes; None when the
+        grid's `.grad` is another tensor."""
+        grid = self.grids[level]
+        buffer, version, written = self.kept.pop(level, (None, None, None))
+        intact = buffer is not None and buffer._version == version
+        if grid.grad is not None:
+            if not (intact and grid.grad.data_ptr() == buffer.data_ptr()):
+                return None
+            index = torch.cat((written, index))  # a second lookup before the step
+        elif intact:
+            buffer.index_fill_(1, written, 0.0)
+        else:
+            buffer = torch.zeros(grid.shape[1], grid[0, 0].numel(), dtype=grid.dtype,
+                                 device=grid.device)
+        grid.grad = buffer.view(grid.shape)
+        self.kept[level] = (buffer, None, index)
+        return buffer
+
+    def written(self, level: int) -> None:
+        """The scatter into `buffer(level, …)` is done: record the version it left."""
+        buffer, _, index = self.kept[level]
+        self.kept[level] = (buffer, buffer._version, index)
 
 
 def _exclusive_transmittance(tau, is_last, ray_index, n_rays):

@@ -29,7 +29,7 @@ from export.format.scene_model import SceneModel
 from train import distributed
 from train.distributed import SINGLE, World
 from train.encoding import positional_encoding
-from train.fast import render_rays
+from train.fast import GridGradients, render_rays
 from train.hull import foreground_mask
 from train.perf import autocast
 from train.presets import ScenePreset
@@ -92,7 +92,8 @@ def make_state(scene: Scene, train_idx: np.ndarray, model: torch.nn.Module,
                generator: torch.Generator, device: torch.device, near: float,
                far: float) -> TrainState:
     """The training views `train_idx` of `scene` on `device`, plus every ray of them when
-    the preset trains on ray batches, plus the fast field's ray pool."""
+    the preset trains on ray batches, plus the fast field's ray pool (and its grids'
+    gradients kept from step to step: `train.fast.GridGradients`)."""
     images = torch.as_tensor(scene.images[train_idx], device=device)
     K = torch.as_tensor(np.asarray(scene.camera(train_idx)), dtype=torch.float32, device=device)
     poses = torch.as_tensor(scene.poses[train_idx], dtype=torch.float32, device=device)
@@ -112,6 +113,7 @@ def make_state(scene: Scene, train_idx: np.ndarray, model: torch.nn.Module,
         state.directions = torch.stack([d for _, d in rays]).reshape(-1, 3)
         state.colours = images.reshape(-1, 3)
     if preset.kind == "fast":
+        model.grid_gradients = GridGradients(model.grids)
         state.ray_pool, state.background_ray = _fast_ray_pool(
             scene.images[train_idx], scene.background, preset, generator, device, alpha)
     return state

@@ -1,10 +1,14 @@
+import copy
+
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from train.atlas import atlas_lookup, atlas_tiles, build_atlas, pair_atlas, tile_grid
 from train.data import load_scene
-from train.fast import SCATTER_CELLS_PER_POINT, FastConfig, FastField, render_rays
+from train.fast import (SCATTER_CELLS_PER_POINT, FastConfig, FastField, GridGradients,
+                        render_rays)
 from train.fit_scene import train_scene
 from train.presets import get_preset
 from train.rendering import volumetric_rendering
@@ -135,6 +139,75 @@ def test_training_lookup_scatters_the_gradient_grid_sample_computes():
     want = torch.autograd.grad((expected * upstream).sum(), list(field.grids))
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-5)
+
+
+def test_a_coarse_grid_s_gradient_is_grid_sample_s_backward_without_a_second_lookup(
+        monkeypatch):
+    """A coarse level's gradient in training comes from grid_sample's backward op called
+    directly (`_dense_grid_grad`): the gradient autograd gives, split across 2 threads with
+    an odd count that needs padding, and no grid_sample forward run again in the backward."""
+    torch.manual_seed(0)
+    field = FastField(FastConfig(resolutions=(8, (5, 7, 9))))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.uniform_(-1.0, 1.0)
+    n = 20_001
+    x = torch.rand(n, 3) * 2.4 - 1.2
+    upstream = torch.randn(n, 2 * 2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        expected = field._lookup(x, tuple(field.grids))  # grid_sample's autograd
+        want = torch.autograd.grad((expected * upstream).sum(), list(field.grids))
+        got_features = field._features(x)
+        lookups = []
+        original = F.grid_sample
+        monkeypatch.setattr(F, "grid_sample", lambda *a, **k: lookups.append(1) or original(*a, **k))
+        got = torch.autograd.grad((got_features * upstream).sum(), list(field.grids))
+    finally:
+        torch.set_num_threads(threads)
+    assert lookups == []
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
+
+
+def test_kept_grid_gradients_are_the_fresh_gradients_step_after_step():
+    """With `GridGradients` (training's) a fine grid's gradient is scattered into a buffer
+    kept from step to step, cleared where the last step wrote: each step's `.grad` must be
+    the fresh gradient to the bit — step after step, after something else changed the buffer
+    (an in-place op: zeroed whole), for two lookups in one backward (summed), and with a
+    foreign `.grad` there first (accumulated the usual way)."""
+    torch.manual_seed(0)
+    kept = FastField(FastConfig(resolutions=(8, (40, 30, 50), 48)))
+    with torch.no_grad():
+        for grid in kept.grids:
+            grid.uniform_(-1.0, 1.0)
+    fresh = copy.deepcopy(kept)
+    kept.grid_gradients = GridGradients(kept.grids)
+    assert [g[0, 0].numel() >= SCATTER_CELLS_PER_POINT * 500 for g in kept.grids] == \
+        [False, True, True]
+
+    def step(field, points, upstreams, start):
+        for grid, first in zip(field.grids, start):
+            grid.grad = None if first is None else first.clone()
+        for x, upstream in zip(points, upstreams):
+            (field._features(x) * upstream).sum().backward()
+        return [grid.grad.clone() for grid in field.grids]
+
+    for round in range(5):
+        points = [torch.rand(500, 3) * 2.2 - 1.1 for _ in range(2 if round == 3 else 1)]
+        upstreams = [torch.randn(500, 6) for _ in points]
+        start = [torch.randn_like(g) if round == 4 else None for g in kept.grids]
+        got, want = step(kept, points, upstreams, start), step(fresh, points, upstreams, start)
+        # two lookups: the kept buffer sums their scatters in one, autograd adds two tensors
+        tolerance = 1e-6 if round == 3 else 0.0
+        for level, (a, b) in enumerate(zip(got, want)):
+            torch.testing.assert_close(a, b, atol=tolerance, rtol=tolerance,
+                                       msg=f"round {round}, level {level}")
+        if round < 4:  # the buffer is the grid's .grad
+            assert kept.grids[1].grad.data_ptr() == kept.grid_gradients.kept[1][0].data_ptr()
+        if round == 1:
+            kept.grids[2].grad.add_(1.0)  # another write: the next step must zero it whole
 
 
 ATLAS_ATOL = 2e-4
