@@ -13,7 +13,7 @@ frames the window reports (viewer.app.AppStats: when each move began, when each 
 the screen and when the view it shows last changed):
 
 - first picture: from a move's first view change to the first frame on screen that shows a
-  view of that move (reduced while moving, sized by viewer.progressive to ~80 ms), for moves
+  view of that move (reduced while moving, sized by viewer.progressive to ~60 ms), for moves
   from a still picture and for moves that interrupt a refinement under way (a second run per
   window whose drags come INTERRUPT_AFTER s apart);
 - refined: from the camera stopping (the move's last view change) to its full-size frame on

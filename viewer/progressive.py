@@ -15,8 +15,11 @@ import numpy as np
 
 SETTLE_SECONDS = 0.15
 """The view counts as moving until it has been still this long (then the refinement starts)."""
-INTERACTIVE_SECONDS = 0.08
-"""Frame-time budget while the view moves."""
+INTERACTIVE_SECONDS = 0.06
+"""Frame-time budget while the view moves. A first picture after a move costs this plus the
+window's own latency (the UI loop, the worker hand-off, the draw: ~15 ms) and the machine's
+jitter (the worst of 16 moves ~1.35× their median), and should stay under 100 ms: at 0.08 s
+fern's worst move took 107 ms, at 0.06 s 84 ms (BENCHMARKS.md, "Session 29")."""
 SCALE_STEP = math.sqrt(2.0)
 """+/- change the render's pixel count by 2×."""
 MIN_SCALE = 1.0 / 32.0
@@ -42,7 +45,7 @@ class Progressive:
         """Of the moving frames, from request to shown: a small frame pays the window's fixed
         cost per frame (the worker hand-off, the lookups' setup, one onnxruntime call, the
         draw) that a full-size frame spreads over many pixels, so sizing it from the full
-        frames' rate overshoots the budget (fern: 105–142 ms for an 80 ms budget)."""
+        frames' rate overshoots the budget (fern: 105–142 ms for an 80 ms budget, session 19)."""
 
     def full_size(self, window_size: tuple[int, int]) -> tuple[int, int]:
         w, h = window_size

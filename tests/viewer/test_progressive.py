@@ -9,8 +9,8 @@ def test_progressive_sizes_follow_scale_and_throughput():
     policy = Progressive(scale=0.5)
     assert policy.full_size((200, 100)) == (100, 50)
     assert policy.interactive_size((200, 100)) == (25, 12)  # no measurement yet: ¼ per side
-    policy.measured(pixels=5000, seconds=1.0)  # 5000 px/s · 0.08 s = 400 px = 4² · 25
-    assert policy.interactive_size((200, 100)) == (28, 14)
+    policy.measured(pixels=5000, seconds=1.0)  # 5000 px/s · 0.06 s = 300 px of 5000
+    assert policy.interactive_size((200, 100)) == (24, 12)  # √(300 / 5000) per side
     policy.measured(pixels=10**9, seconds=1.0)
     assert policy.interactive_size((200, 100)) == (100, 50)  # fast enough: full while moving
     policy.finer(), policy.finer(), policy.finer()
@@ -23,7 +23,7 @@ def test_progressive_sizes_follow_scale_and_throughput():
 def test_full_size_follows_the_window_and_moving_frames_shrink_to_a_sixteenth():
     policy = Progressive()  # the window's default: scale 1, the window's own size
     assert policy.full_size((800, 600)) == (800, 600)
-    policy.measured(pixels=1000, seconds=1.0)  # very slow: 80 px per moving frame
+    policy.measured(pixels=1000, seconds=1.0)  # very slow: 60 px per moving frame
     assert policy.interactive_size((800, 600)) == (50, 38)  # 1/16 per side at the least
     policy.coarser()
     assert policy.full_size((800, 600)) == (566, 424)  # half the pixels
@@ -57,10 +57,10 @@ def test_moving_frames_are_sized_from_what_moving_frames_took():
     moving frame has been measured (request to shown), the next is sized from its rate, not
     from the refinements' faster one."""
     policy = Progressive()
-    policy.measured(pixels=500_000, seconds=1.0)  # refinements: 500 k px/s -> 200² moving
-    assert policy.interactive_size((400, 400)) == (200, 200)
+    policy.measured(pixels=500_000, seconds=1.0)  # refinements: 500 k px/s -> 173² moving
+    assert policy.interactive_size((400, 400)) == (173, 173)
     policy.measured(pixels=200 * 200, seconds=0.06, moving_seconds=0.32)  # it took 320 ms
-    assert policy.interactive_size((400, 400)) == (100, 100)  # 125 k px/s · 0.08 s = 100²
+    assert policy.interactive_size((400, 400)) == (87, 87)  # 125 k px/s · 0.06 s = 87²
     assert policy.pixels_per_second > 500_000  # the stages' rate still sizes refine blocks
 
 
