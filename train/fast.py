@@ -12,9 +12,9 @@ An occupancy grid (a [G, G, G] bitfield over the same box, a buffer of the modul
 in the checkpoint and the ONNX metadata) marks the cells that can hold density; samples in
 empty cells are skipped while training and rendering.
 
-Length (~520 lines): the field (grids, MLPs, occupancy, TV), the scattered gradient of its
-training lookup and the packed renderer that training and evaluation share; the lookup of a
-trained model, through atlases, is train/atlas.py.
+Length (~590 lines): the field (grids, MLPs, occupancy, TV), the gradient of its training
+lookup (scattered, into buffers kept between steps) and the packed renderer that training and
+evaluation share; the lookup of a trained model, through atlases, is train/atlas.py.
 """
 
 from __future__ import annotations
@@ -328,8 +328,8 @@ def _per_thread(x: torch.Tensor) -> torch.Tensor:
 
 def _dense_grid_grad(x: torch.Tensor, grid: torch.Tensor, upstream: torch.Tensor) -> torch.Tensor:
     """The gradient of `FastField._lookup(x, (grid,))` for the upstream gradient [n, features]:
-    grid_sample's own backward op, called without autograd recomputing the forward lookup
-    first (that cost as much as the backward again)."""
+    grid_sample's own backward op, called without autograd running the forward lookup again
+    first (BENCHMARKS.md, "Session 29")."""
     positions = _per_thread(x)
     parts, m = positions.shape[:2]
     features = grid.shape[1]
@@ -411,8 +411,8 @@ class _GridLookup(torch.autograd.Function):
 class GridGradients:
     """The fine grids' gradients in training, written into buffers kept from step to step:
     a buffer is zero except at the cells the last step's scatter wrote, which the next
-    backward clears (`index_fill_`, per point) instead of writing a whole zero grid again
-    (fern's finest level, 47 M entries: 13 ms of a ~150 ms step; BENCHMARKS.md, "Session 29").
+    backward clears (`index_fill_`, a cost per point) instead of writing a whole zero grid
+    again (a cost per cell: fern's finest level has 47 M; BENCHMARKS.md, "Session 29").
 
     `buffer` makes it the grid's `.grad` itself (the lookup's backward returns None for that
     grid), so only `Tensor.backward` sees it, not `torch.autograd.grad`: training alone sets

@@ -17,9 +17,9 @@ SETTLE_SECONDS = 0.15
 """The view counts as moving until it has been still this long (then the refinement starts)."""
 INTERACTIVE_SECONDS = 0.06
 """Frame-time budget while the view moves. A first picture after a move costs this plus the
-window's own latency (the UI loop, the worker hand-off, the draw: ~15 ms) and the machine's
-jitter (the worst of 16 moves ~1.35× their median), and should stay under 100 ms: at 0.08 s
-fern's worst move took 107 ms, at 0.06 s 84 ms (BENCHMARKS.md, "Session 29")."""
+window's own latency (the UI loop, the worker hand-off, the draw) and the machine's jitter,
+and should stay under 100 ms in the worst move, not only the median (BENCHMARKS.md,
+"Session 29": 0.08 s let fern's worst move past it)."""
 SCALE_STEP = math.sqrt(2.0)
 """+/- change the render's pixel count by 2×."""
 MIN_SCALE = 1.0 / 32.0
