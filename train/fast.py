@@ -295,10 +295,12 @@ class FastField(nn.Module):
         idx = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 3)
         jitter = torch.rand(idx.shape, generator=generator)
         x = (idx + jitter) / G * 2.0 - 1.0
-        points = x * self.half_extent + self.center
-        sigma = torch.cat([self.density(p) for p in points.split(chunk)])
+        # evaluated x fastest, the grids' fastest axis (W), so that neighbouring points read
+        # neighbouring memory (in cell order z varies fastest: a whole depth slice apart)
+        points = (x * self.half_extent + self.center).reshape(G, G, G, 3).permute(2, 1, 0, 3)
+        sigma = torch.cat([self.density(p) for p in points.reshape(-1, 3).split(chunk)])
         self.occupancy_density.copy_(torch.maximum(self.occupancy_density * decay,
-                                                   sigma.reshape(G, G, G)))
+                                                   sigma.reshape(G, G, G).permute(2, 1, 0)))
         hull = getattr(self, "hull", None)
         # never above the mean density (instant-ngp): a field still faint everywhere (early,
         # or after a bad step) keeps its densest cells. An empty grid would send no sample to

@@ -369,6 +369,30 @@ def test_total_variation_weight_smooths_cells_no_ray_constrains():
     assert _exact_total_variation(smooth) < 0.5 * _exact_total_variation(plain)
 
 
+def test_the_occupancy_update_scores_each_cell_at_its_point_read_x_fastest():
+    """update_occupancy evaluates its one random point a cell with x varying fastest (the
+    grids' fastest axis, so neighbouring points read neighbouring memory) and files each σ
+    under its own cell: cell (i, j, k) gets σ at (i, j, k) + its jitter, drawn in cell order."""
+    G = 8
+    field = FastField(FastConfig(resolutions=(8,), occupancy_resolution=G))
+    calls = []
+
+    def density(points):  # σ from the point alone: where each value lands is checkable
+        calls.append(points)
+        x = field.normalise(points)  # in [-1, 1]³: σ in [89, 311], all positive
+        return 200.0 + x[:, 0] + 10.0 * x[:, 1] + 100.0 * x[:, 2]
+
+    field.density = density
+    field.update_occupancy(threshold=0.0, decay=0.0, generator=torch.Generator().manual_seed(3))
+    cells = ((field.normalise(calls[0][:3]) + 1.0) / 2.0 * G).floor().long()
+    assert cells.tolist() == [[0, 0, 0], [1, 0, 0], [2, 0, 0]]  # x fastest
+    index = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1)
+    jitter = torch.rand((G ** 3, 3), generator=torch.Generator().manual_seed(3)).reshape(G, G, G, 3)
+    points = ((index + jitter) / G * 2.0 - 1.0) * field.half_extent + field.center
+    torch.testing.assert_close(field.occupancy_density, density(points.reshape(-1, 3))
+                               .reshape(G, G, G), atol=1e-5, rtol=0)
+
+
 def test_occupancy_update_never_empties_a_faint_field():
     """A field whose density is below the threshold everywhere (early training, or after a
     bad step) keeps its densest cells: an empty grid would stop all training for good. A
