@@ -2,7 +2,7 @@
 (issue 26: more steps in the same budget): the baseline is grid_sample's own autograd (its
 backward over the per-thread expanded grids, and the full pass looking every visible sample's
 features up again after the early-termination probe); the current path is `train.fast`'s
-(`_GridLookup`: the gradient scattered into each sample's 8 corner cells; the probe's
+(`GridLookup`: the gradient scattered into each sample's 8 corner cells; the probe's
 features taken back).
 
     python bench/bench_step.py                              # fern images_8, from scratch
@@ -110,7 +110,7 @@ def compare_lookups(step, state, iteration: int, args) -> tuple[list, list]:
     return ["lookup", "ms a step (median)", "best", "speed-up"], rows
 
 
-def autograd_dense_grid_grad(x, grid, upstream):
+def autograddense_grid_grad(x, grid, upstream):
     """The coarse levels' gradient before session 29: autograd over the lookup run again."""
     from train.fast import FastField
     with torch.enable_grad():
@@ -120,17 +120,17 @@ def autograd_dense_grid_grad(x, grid, upstream):
 
 def compare_backward(step, state, iteration: int, args) -> tuple[list, list]:
     """(header, rows): the lookup's backward before session 29 and its two savings."""
-    import train.fast as fast
+    import train.grid_gradient as gradient
 
-    direct, kept = fast._dense_grid_grad, state.model.grid_gradients
+    direct, kept = gradient.dense_grid_grad, state.model.grid_gradients
 
     def use(dense, gradients):
         def apply():
-            fast._dense_grid_grad = dense
+            gradient.dense_grid_grad = dense
             state.model.grid_gradients = gradients
         return apply
 
-    settings = {"before: autograd coarse, fresh fine": use(autograd_dense_grid_grad, None),
+    settings = {"before: autograd coarse, fresh fine": use(autograddense_grid_grad, None),
                 "direct coarse backward": use(direct, None),
                 "direct + fine buffers kept (now)": use(direct, kept)}
     try:

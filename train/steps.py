@@ -29,7 +29,8 @@ from export.format.scene_model import SceneModel
 from train import distributed
 from train.distributed import SINGLE, World
 from train.encoding import positional_encoding
-from train.fast import GridGradients, render_rays
+from train.fast import render_rays
+from train.grid_gradient import GridGradients
 from train.hull import foreground_mask
 from train.perf import autocast
 from train.presets import ScenePreset
@@ -93,7 +94,7 @@ def make_state(scene: Scene, train_idx: np.ndarray, model: torch.nn.Module,
                far: float) -> TrainState:
     """The training views `train_idx` of `scene` on `device`, plus every ray of them when
     the preset trains on ray batches, plus the fast field's ray pool (and its grids'
-    gradients kept from step to step: `train.fast.GridGradients`)."""
+    gradients kept from step to step: `train.grid_gradient.GridGradients`)."""
     images = torch.as_tensor(scene.images[train_idx], device=device)
     K = torch.as_tensor(np.asarray(scene.camera(train_idx)), dtype=torch.float32, device=device)
     poses = torch.as_tensor(scene.poses[train_idx], dtype=torch.float32, device=device)

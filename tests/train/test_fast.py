@@ -7,9 +7,9 @@ import torch.nn.functional as F
 
 from train.atlas import atlas_lookup, atlas_tiles, build_atlas, pair_atlas, tile_grid
 from train.data import load_scene
-from train.fast import (SCATTER_CELLS_PER_POINT, FastConfig, FastField, GridGradients,
-                        render_rays)
+from train.fast import FastConfig, FastField, render_rays
 from train.fit_scene import train_scene
+from train.grid_gradient import SCATTER_CELLS_PER_POINT, GridGradients
 from train.presets import get_preset
 from train.rendering import volumetric_rendering
 from train.sampling import stratified_sampling
@@ -115,7 +115,7 @@ def test_lookup_split_across_threads_equals_the_exported_single_batch():
 
 def test_training_lookup_scatters_the_gradient_grid_sample_computes():
     """In training a fine grid's gradient is scattered into each point's 8 corner cells
-    (`_GridLookup`), a coarse one's comes from grid_sample's backward; values and gradients
+    (`GridLookup`), a coarse one's comes from grid_sample's backward; values and gradients
     must equal grid_sample's own, on grids with unequal sides (the finest two scattered:
     ≥ SCATTER_CELLS_PER_POINT cells a point), points inside, on the faces and outside the
     box (border padding clamps them to the faces)."""
@@ -144,7 +144,7 @@ def test_training_lookup_scatters_the_gradient_grid_sample_computes():
 def test_a_coarse_grid_s_gradient_is_grid_sample_s_backward_without_a_second_lookup(
         monkeypatch):
     """A coarse level's gradient in training comes from grid_sample's backward op called
-    directly (`_dense_grid_grad`): the gradient autograd gives, split across 2 threads with
+    directly (`dense_grid_grad`): the gradient autograd gives, split across 2 threads with
     an odd count that needs padding, and no grid_sample forward run again in the backward."""
     torch.manual_seed(0)
     field = FastField(FastConfig(resolutions=(8, (5, 7, 9))))
