@@ -60,7 +60,7 @@ def main() -> int:
     kind = scene.scene_model.kind if scene.scene_model is not None else "object"
     preset, _ = for_scene_model(get_preset("fast"), kind)
     run = _start(scene, preset, None, None, torch.device("cpu"), None, False)
-    grids = [g.detach() for g in run.state.model.grids]
+    grids = [g.detach().contiguous() for g in run.state.model.grid_views()]  # [1, C, D, H, W]
     ways = {"pair_atlas(tile_grid) (before)": lambda g: pair_atlas(tile_grid(g), g.shape[-2]),
             "build_atlas (now)": build_atlas}
     if args.first_in_process is not None:  # memory the process has not touched yet

@@ -14,6 +14,10 @@ batch buys in rays a second: the grids' Adam costs per step, not per ray). With 
 the lookup's backward three ways (session 29): a coarse level's gradient through autograd (its
 lookup run again) and every fine grid's gradient a fresh zero grid each step (before); the
 coarse backward op called directly; that and the fine grids' buffers kept (`GridGradients`).
+With --layout, the grids (and their Adam moments) stored as grid_sample reads them, [1, C, D,
+H, W] (before session 30), against depth fastest (`train.grid_gradient.stored_grid`, now);
+the occupancy update reads cells z fastest in both (session 29 read the old layout x fastest,
+~2 ms a step less: BENCHMARKS.md, "Session 29").
 
 The two alternate, --steps each, --repeats times (these machines drift: a ratio inside one
 run is what to read). A fresh model first trains --warmup steps so that the occupancy grid
@@ -58,6 +62,8 @@ def main() -> int:
                    help="comma-separated rays a step: compare batch sizes instead of lookups")
     p.add_argument("--backward", action="store_true",
                    help="compare the lookup's backward (session 29) instead of lookups")
+    p.add_argument("--layout", action="store_true",
+                   help="compare the grids' layouts (session 30) instead of lookups")
     args = show_defaults(p).parse_args()
     if not args.data.exists():
         print(f"{args.data}: not found (pass --data)", file=sys.stderr)
@@ -84,6 +90,8 @@ def main() -> int:
                                        [int(r) for r in args.rays.split(",")])
     elif args.backward:
         header, rows = compare_backward(step, state, iteration, args)
+    elif args.layout:
+        header, rows = compare_layouts(step, state, iteration, args)
     else:
         header, rows = compare_lookups(step, state, iteration, args)
     print(f"{scene.name}: {scene.W}×{scene.H}, {kind}, occupied "
@@ -140,6 +148,47 @@ def compare_backward(step, state, iteration: int, args) -> tuple[list, list]:
     base = statistics.median(times["before: autograd coarse, fresh fine"])
     rows = [[name, *_ms(t), round(base / statistics.median(t), 3)] for name, t in times.items()]
     return ["backward", "ms a step (median)", "best", "speed-up"], rows
+
+
+def compare_layouts(step, state, iteration: int, args) -> tuple[list, list]:
+    """(header, rows): the grids stored [1, C, D, H, W] and read at the points as they are
+    (before) against stored depth fastest and read at the flipped points (now). Switching
+    transposes every grid and its Adam moments in place of the parameter's data (untimed)."""
+    import train.fast as fast
+    import train.grid_gradient as gradient
+
+    model, optimizer = state.model, state.optimizer
+    functions = {name: getattr(gradient, name) for name in ("stored_coordinates", "grid_view")}
+    same = lambda t: t  # noqa: E731
+    layout = ["now"]
+
+    def use(name):
+        def apply():
+            if layout[0] != name:  # the same transpose both ways (`stored_grid`)
+                for grid in model.grids:
+                    grid.data = grid.data.transpose(2, 4).contiguous()
+                    grid.grad = None
+                    moments = optimizer.state.get(grid, {})
+                    for key in ("exp_avg", "exp_avg_sq"):
+                        if key in moments:
+                            moments[key] = moments[key].transpose(2, 4).contiguous()
+                model.grid_gradients = gradient.GridGradients(model.grids)
+                layout[0] = name
+            for module in (fast, gradient):
+                for function, original in functions.items():
+                    if hasattr(module, function):
+                        setattr(module, function, original if name == "now" else same)
+        return apply
+
+    settings = {"[1, C, D, H, W] (before)": use("before"),
+                "depth fastest, [1, C, W, H, D] (now)": use("now")}
+    try:
+        times = alternate(step, state, iteration, settings, args.steps, args.repeats)
+    finally:
+        use("now")()
+    base = statistics.median(times["[1, C, D, H, W] (before)"])
+    rows = [[name, *_ms(t), round(base / statistics.median(t), 3)] for name, t in times.items()]
+    return ["grids stored", "ms a step (median)", "best", "speed-up"], rows
 
 
 def compare_batches(step, state, iteration: int, args, batches: list[int]

@@ -1,13 +1,16 @@
 """checkpoint.pt: everything needed to rebuild a trained model without any other file.
 
 Layout (see DESIGN.md):
-    {"format": 1, "kind": "image" | "nerf", "model_config": {...}, "render_config": {...},
+    {"format": 2, "kind": "image" | "nerf" | "fast", "model_config": {...}, "render_config": {...},
      "state_dict": ..., "optimizer": ... | None, "iteration": n, "metrics": {...},
      "producer": "nerf-onnx <version>"}
 
 render_config for scene kinds: near, far, n_samples, height, width, intrinsics [3][3],
 poses [N][4][4] (training cameras, camera-to-world OpenCV), background [3], scene_center [3],
 scene_radius, plus the preset name. For image kinds: image_size [H, W].
+
+Format 2 stores the fast field's grids depth fastest (`train.grid_gradient.stored_grid`), with
+their Adam moments; a format 1 checkpoint's grids are transposed so when it is read.
 """
 
 from __future__ import annotations
@@ -22,9 +25,10 @@ import torch
 from export.format.errors import UserError, atomic_path
 from export.format.metadata import build_metadata, producer
 from train.fast import FastConfig, FastField
+from train.grid_gradient import stored_grid
 from train.models import ImageMLP, ImageMLPConfig, NerfConfig, NerfMLP
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
 
 # kind -> (config dataclass, module class). New scene models register here.
 MODEL_KINDS: dict[str, tuple[type, type]] = {
@@ -84,14 +88,32 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     if payload["kind"] not in MODEL_KINDS:
         known = ", ".join(sorted(MODEL_KINDS))
         raise UserError(f"{path}: unknown model kind {payload['kind']!r} (known: {known})")
-    version = payload.get("format", CHECKPOINT_FORMAT)
+    version = payload.get("format", 1)
     if isinstance(version, bool) or not isinstance(version, int) or version > CHECKPOINT_FORMAT:
         raise UserError(f"{path}: checkpoint format {version!r} is not supported by this "
-                        f"nerf-onnx (it reads format {CHECKPOINT_FORMAT}; a newer version "
-                        f"wrote the file?)")
+                        f"nerf-onnx (it reads formats 1 to {CHECKPOINT_FORMAT}; a newer "
+                        f"version wrote the file?)")
     if not isinstance(payload.get("render_config", {}), dict):
         raise UserError(f"{path}: 'render_config' must be a dict")
-    return payload
+    return _upgraded(payload) if version < 2 else payload
+
+
+def _upgraded(payload: dict) -> dict:
+    """A format 1 checkpoint as format 2: a fast field's grids ("grids.N" of the state dict,
+    [1, C, D, H, W]) and their Adam moments stored depth fastest (`stored_grid`). A fast
+    field's only 5-D tensors are its grids, so every 5-D tensor of its optimiser's state is
+    a grid's moment."""
+    if payload["kind"] != "fast":
+        return {**payload, "format": 2}
+    state_dict = {name: stored_grid(t) if name.startswith("grids.") and t.dim() == 5 else t
+                  for name, t in payload["state_dict"].items()}
+    optimizer = payload.get("optimizer")
+    if optimizer:
+        optimizer = {**optimizer, "state": {
+            index: {key: stored_grid(t) if torch.is_tensor(t) and t.dim() == 5 else t
+                    for key, t in state.items()}
+            for index, state in optimizer["state"].items()}}
+    return {**payload, "format": 2, "state_dict": state_dict, "optimizer": optimizer}
 
 
 def scene_render_config(payload: dict, path: str | os.PathLike) -> dict:

@@ -12,7 +12,7 @@ An occupancy grid (a [G, G, G] bitfield over the same box, a buffer of the modul
 in the checkpoint and the ONNX metadata) marks the cells that can hold density; samples in
 empty cells are skipped while training and rendering.
 
-Length (~460 lines): the field (grids, MLPs, occupancy, TV) and the packed renderer that
+Length (~470 lines): the field (grids, MLPs, occupancy, TV) and the packed renderer that
 training and evaluation share; the gradient of its training lookup is train/grid_gradient.py,
 the lookup of a trained model, through atlases, train/atlas.py.
 """
@@ -31,7 +31,8 @@ from export.format.conventions import LAST_DELTA
 from export.format.scene_model import SceneModel
 from train.atlas import atlas_lookup, build_atlas, pair_atlas, tile_grid
 from train.encoding import encoded_dim, positional_encoding
-from train.grid_gradient import GridGradients, GridLookup, per_thread
+from train.grid_gradient import (GridGradients, GridLookup, grid_view, per_thread,
+                                 stored_coordinates, stored_grid, unstored_grid)
 from train.rendering import RenderResult
 from train.scene_model import sample_along_rays
 
@@ -119,8 +120,9 @@ class FastField(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.grids = nn.ParameterList([
-            nn.Parameter(torch.empty(1, c.features, *c.grid_shape(level)).uniform_(-1e-4, 1e-4))
+        self.grids = nn.ParameterList([  # stored depth fastest: `stored_grid`, `grid_view`
+            nn.Parameter(stored_grid(torch.empty(1, c.features, *c.grid_shape(level))
+                                     .uniform_(-1e-4, 1e-4)))
             for level in range(len(c.resolutions))
         ])
         in_dim = c.features * len(c.resolutions)
@@ -163,7 +165,7 @@ class FastField(nn.Module):
         atlas = getattr(self, "lookup", "atlas") == "atlas"  # (checkpoints pickled before it)
         if known is None and atlas and torch.compiler.is_exporting():
             atlases = []
-            for level, g in enumerate(self.grids):  # the stored tiles, else the grid's
+            for level, g in enumerate(self.grid_views()):  # the stored tiles, else the grid's
                 tiles = getattr(self, f"export_tiles_{level}", None)
                 atlases.append(pair_atlas(tile_grid(g) if tiles is None else tiles, g.shape[-2]))
             return atlas_lookup(x, atlases, self._shapes())
@@ -180,7 +182,8 @@ class FastField(nn.Module):
         key = tuple((g.data_ptr(), g._version) for g in self.grids)
         if self._atlas_cache is None or self._atlas_cache[0] != key:
             self._atlas_cache = None  # free the old atlases before building the new
-            self._atlas_cache = (key, [build_atlas(g.detach()) for g in self.grids])
+            self._atlas_cache = (key, [build_atlas(unstored_grid(g.detach()))
+                                       for g in self.grids])
         return self._atlas_cache[1]
 
     def store_tiles_for_export(self) -> None:
@@ -190,11 +193,17 @@ class FastField(nn.Module):
         Slice pair and a Concat a level, folded: fern's 900 s model opens in ~2.5 s
         instead of 1, or ~6 s with the tiling itself in the graph)."""
         for level, g in enumerate(self.grids):
-            self.register_buffer(f"export_tiles_{level}", tile_grid(g.detach()).contiguous(),
+            self.register_buffer(f"export_tiles_{level}",
+                                 tile_grid(unstored_grid(g.detach())).contiguous(),
                                  persistent=False)
 
+    def grid_views(self) -> list[torch.Tensor]:
+        """Each grid level [1, C, D, H, W] in grid_sample's order (z, y, x): views of the
+        stored grids (`train.grid_gradient.grid_view`), to read or write."""
+        return [grid_view(g) for g in self.grids]
+
     def _shapes(self) -> list[tuple[int, int, int]]:
-        return [tuple(g.shape[-3:]) for g in self.grids]
+        return [tuple(g.shape[-3:]) for g in self.grid_views()]
 
     def train(self, mode: bool = True):
         self._atlas_cache = None  # training changes the grids: drop the atlases' memory
@@ -205,9 +214,10 @@ class FastField(nn.Module):
 
     @staticmethod
     def _lookup(x: torch.Tensor, grids) -> torch.Tensor:
-        """[n, features · levels]: every grid's trilinear features at x [n, 3] in [-1, 1]³."""
+        """[n, features · levels]: every grid's trilinear features at x [n, 3] in [-1, 1]³;
+        grids: stored (`stored_grid`), read at `stored_coordinates`."""
         n = x.shape[0]
-        grid = per_thread(x)
+        grid = per_thread(stored_coordinates(x))
         parts = grid.shape[0]
         feats = [F.grid_sample(g.expand(parts, -1, -1, -1, -1), grid, mode="bilinear",
                                padding_mode="border", align_corners=True)
@@ -255,14 +265,15 @@ class FastField(nn.Module):
         """
         total = 0.0
         for g in self.grids:
-            D, H, W = g.shape[-3:]
-            flat = g.reshape(g.shape[1], -1)  # [features, D·H·W], index (d · H + h) · W + w
+            D, H, W = grid_view(g).shape[-3:]
+            step = torch.tensor(grid_view(g).stride()[-3:])  # a cell's successor along z, y, x
+            flat = g.reshape(g.shape[1], -1)  # [features, cells] as stored
             # per axis: cells whose coordinate along it has a successor (< size − 1)
             limit = torch.tensor([float(D), float(H), float(W)]).repeat(3, 1)[..., None]
             limit[[0, 1, 2], [0, 1, 2]] -= 1.0
             cell = (torch.rand((3, 3, n_cells), generator=generator) * limit).long()
-            index = (cell[:, 0] * H + cell[:, 1]) * W + cell[:, 2]  # [axis, n]
-            neighbour = index + torch.tensor([[H * W], [W], [1]])
+            index = (cell * step[:, None]).sum(dim=1)  # [axis, n]
+            neighbour = index + step[:, None]
             # one gather per level (cells and neighbours together): one sparse backward
             values = flat.index_select(1, torch.cat((index, neighbour)).reshape(-1))
             here, there = values.reshape(-1, 2, 3 * n_cells).unbind(1)
@@ -296,12 +307,12 @@ class FastField(nn.Module):
         idx = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1).reshape(-1, 3)
         jitter = torch.rand(idx.shape, generator=generator)
         x = (idx + jitter) / G * 2.0 - 1.0
-        # evaluated x fastest, the grids' fastest axis (W), so that neighbouring points read
-        # neighbouring memory (in cell order z varies fastest: a whole depth slice apart)
-        points = (x * self.half_extent + self.center).reshape(G, G, G, 3).permute(2, 1, 0, 3)
-        sigma = torch.cat([self.density(p) for p in points.reshape(-1, 3).split(chunk)])
+        # evaluated in cell order, z fastest: the stored grids' fastest axis, so that
+        # neighbouring points read neighbouring memory (BENCHMARKS.md, "Session 29")
+        points = x * self.half_extent + self.center
+        sigma = torch.cat([self.density(p) for p in points.split(chunk)])
         self.occupancy_density.copy_(torch.maximum(self.occupancy_density * decay,
-                                                   sigma.reshape(G, G, G).permute(2, 1, 0)))
+                                                   sigma.reshape(G, G, G)))
         hull = getattr(self, "hull", None)
         # never above the mean density (instant-ngp): a field still faint everywhere (early,
         # or after a bad step) keeps its densest cells. An empty grid would send no sample to

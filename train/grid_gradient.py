@@ -3,12 +3,46 @@ grid_sample's values, and each grid level's gradient either from grid_sample's b
 (coarse levels) or scattered into the 8 corner cells of every point (fine levels), into
 buffers kept from step to step (`GridGradients`). The gradient grid_sample's own autograd
 gives (tests/train/test_fast.py), at less cost (BENCHMARKS.md, "Session 15", "Session 29").
+
+The grids are stored depth fastest (`stored_grid`, `grid_view`): grid_sample reads them at
+the flipped coordinates (`stored_coordinates`), and everything here works in that order.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+
+def stored_grid(grid: torch.Tensor) -> torch.Tensor:
+    """[1, C, W, H, D]: a grid level [1, C, D, H, W] (grid_sample's order: z, y, x) as the
+    fast field stores it, x slowest and z fastest. A forward scene's ray marches along z (its
+    NDC depth), so a ray's samples read neighbouring memory instead of slices a whole H·W
+    apart, and a fern step is ~5 % cheaper (BENCHMARKS.md, "Session 30"). The transpose is
+    its own inverse: `grid_view` is the same swap."""
+    return grid.transpose(2, 4).contiguous()
+
+
+def grid_view(stored: torch.Tensor) -> torch.Tensor:
+    """[1, C, D, H, W], grid_sample's order: a stored grid (`stored_grid`) seen as its
+    levels' shapes, the atlases and the tests know them (a view, no copy)."""
+    return stored.transpose(2, 4)
+
+
+def unstored_grid(stored: torch.Tensor, rows: int = 16) -> torch.Tensor:
+    """`grid_view(stored)` copied into a contiguous [1, C, D, H, W] (what `train.atlas` and
+    the export tile), a few rows of H at a time: each block's transpose stays in the cache,
+    faster than `.contiguous()` of the view (BENCHMARKS.md, "Session 30")."""
+    out = stored.new_empty(grid_view(stored).shape)
+    for h in range(0, stored.shape[3], rows):
+        out[0, :, :, h:h + rows].copy_(stored[0, :, :, h:h + rows].permute(0, 3, 2, 1))
+    return out
+
+
+def stored_coordinates(x: torch.Tensor) -> torch.Tensor:
+    """Points x [..., 3] in [-1, 1]³ (x, y, z) as grid_sample's positions in a stored grid:
+    (z, y, x), since grid_sample reads the last coordinate along the first spatial axis."""
+    return x.flip(-1)
 
 
 def per_thread(x: torch.Tensor) -> torch.Tensor:
@@ -24,7 +58,8 @@ def per_thread(x: torch.Tensor) -> torch.Tensor:
 
 
 def dense_grid_grad(x: torch.Tensor, grid: torch.Tensor, upstream: torch.Tensor) -> torch.Tensor:
-    """The gradient of `FastField._lookup(x, (grid,))` for the upstream gradient [n, features]:
+    """The gradient of `FastField._lookup` of one grid for the upstream gradient [n,
+    features], at grid_sample's positions x [n, 3] (`stored_coordinates` of a stored grid):
     grid_sample's own backward op, called without autograd running the forward lookup again
     first (BENCHMARKS.md, "Session 29")."""
     positions = per_thread(x)
@@ -39,9 +74,9 @@ def dense_grid_grad(x: torch.Tensor, grid: torch.Tensor, upstream: torch.Tensor)
 
 def corner_weights(x: torch.Tensor, shape) -> tuple[torch.Tensor, torch.Tensor]:
     """(index [n, 8] into the D·H·W cells of a grid of `shape` (D, H, W), weight [n, 8]): the
-    corners grid_sample's trilinear lookup (align_corners, border padding; x → W, y → H,
-    z → D) blends at points x [n, 3] in [-1, 1]³, and how much of each; corner k is the
-    offset (k & 1, k >> 1 & 1, k >> 2) along (x, y, z)."""
+    corners grid_sample's trilinear lookup (align_corners, border padding; x[:, 0] → W,
+    x[:, 1] → H, x[:, 2] → D) blends at positions x [n, 3] in [-1, 1]³, and how much of
+    each; corner k is the offset (k & 1, k >> 1 & 1, k >> 2) along (W, H, D)."""
     D, H, W = shape
     size = x.new_tensor([W, H, D])
     u = torch.minimum(((x + 1) / 2 * (size - 1)).clamp(min=0), size - 1)
@@ -70,6 +105,9 @@ class GridLookup(torch.autograd.Function):
     gradient per thread, then sums them: on fern's finest levels that was a third of a
     training step. The scatter costs per point instead, so the coarse levels (fewer than
     SCATTER_CELLS_PER_POINT cells a point) keep grid_sample's backward.
+
+    x: the points [n, 3] in the field's [-1, 1]³ (x, y, z); grids: stored (`stored_grid`);
+    lookup(x, grids) -> features [n, features · levels].
     """
 
     @staticmethod
@@ -81,6 +119,7 @@ class GridLookup(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         x, *grids = ctx.saved_tensors
+        x = stored_coordinates(x)
         grads, column = [], 0
         for level, grid in enumerate(grids):
             features, shape = grid.shape[1], grid.shape[-3:]

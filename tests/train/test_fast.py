@@ -9,7 +9,8 @@ from train.atlas import atlas_lookup, atlas_tiles, build_atlas, pair_atlas, tile
 from train.data import load_scene
 from train.fast import FastConfig, FastField, render_rays
 from train.fit_scene import train_scene
-from train.grid_gradient import SCATTER_CELLS_PER_POINT, GridGradients
+from train.grid_gradient import (SCATTER_CELLS_PER_POINT, GridGradients, grid_view, stored_grid,
+                                 unstored_grid)
 from train.presets import get_preset
 from train.rendering import volumetric_rendering
 from train.sampling import stratified_sampling
@@ -267,8 +268,8 @@ def test_the_atlas_lookup_equals_the_3d_lookup():
     field = atlas_field()
     x = atlas_points()
     expected = field._lookup(x, tuple(field.grids))
-    atlases = [pair_atlas(tile_grid(g), g.shape[-2]) for g in field.grids]
-    got = atlas_lookup(x, atlases, [tuple(g.shape[-3:]) for g in field.grids])
+    atlases = [pair_atlas(tile_grid(g), g.shape[-2]) for g in field.grid_views()]
+    got = atlas_lookup(x, atlases, [tuple(g.shape[-3:]) for g in field.grid_views()])
     assert got.shape == expected.shape == (x.shape[0], 2 * 4)
     torch.testing.assert_close(got, expected, atol=ATLAS_ATOL, rtol=0)
 
@@ -279,11 +280,11 @@ def test_an_evaluating_field_looks_up_its_atlases_and_rebuilds_them_when_the_gri
     atlases follow an in-place change of the grids."""
     field = atlas_field()
     x = atlas_points(4_001)
-    shapes = [tuple(g.shape[-3:]) for g in field.grids]
+    shapes = [tuple(g.shape[-3:]) for g in field.grid_views()]
 
     def through_atlases():
         return atlas_lookup(x, [pair_atlas(tile_grid(g.detach()), g.shape[-2])
-                                for g in field.grids], shapes)
+                                for g in field.grid_views()], shapes)
 
     with torch.no_grad():
         assert not torch.equal(through_atlases(), field._lookup(x, tuple(field.grids)))
@@ -341,6 +342,57 @@ def _exact_total_variation(field):
     return total
 
 
+def test_the_grids_are_stored_depth_fastest_and_read_as_grid_sample_reads_their_views():
+    """A grid level is stored [1, C, W, H, D] (z fastest in memory); the training lookup of
+    the stored grids gives grid_sample's values of their [1, C, D, H, W] views at the points
+    as they are (x → W, y → H, z → D); the view, its copy and the store are one another's
+    inverses, to the bit."""
+    field = FastField(FastConfig(resolutions=((5, 7, 9), (11, 6, 4)), features=3))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.normal_(0.0, 1.0, generator=torch.Generator().manual_seed(1))
+    for grid, view, (x, y, z) in zip(field.grids, field.grid_views(), field.config.resolutions):
+        assert grid.is_contiguous() and grid.shape == (1, 3, x, y, z)
+        assert view.shape == (1, 3, z, y, x) and view.stride()[2] == 1
+        assert torch.equal(unstored_grid(grid), view) and unstored_grid(grid).is_contiguous()
+        assert torch.equal(stored_grid(view), grid) and torch.equal(grid_view(grid), view)
+    x = torch.rand(3_000, 3, generator=torch.Generator().manual_seed(2)) * 2.4 - 1.2
+    expected = torch.cat([F.grid_sample(view.detach(), x[None, :, None, None], mode="bilinear",
+                                        padding_mode="border", align_corners=True)
+                          .reshape(3, -1) for view in field.grid_views()]).T
+    torch.testing.assert_close(field._lookup(x, tuple(field.grids)).detach(), expected,
+                               atol=1e-6, rtol=0)
+
+
+def _total_variation_of_the_views(field, n_cells, generator):
+    """`total_variation` as it was on grids stored [1, C, D, H, W] (the cells drawn alike)."""
+    total = 0.0
+    for g in field.grid_views():
+        D, H, W = g.shape[-3:]
+        flat = g.contiguous().reshape(g.shape[1], -1)
+        limit = torch.tensor([float(D), float(H), float(W)]).repeat(3, 1)[..., None]
+        limit[[0, 1, 2], [0, 1, 2]] -= 1.0
+        cell = (torch.rand((3, 3, n_cells), generator=generator) * limit).long()
+        index = (cell[:, 0] * H + cell[:, 1]) * W + cell[:, 2]
+        values = flat.index_select(1, torch.cat((index, index + torch.tensor([[H * W], [W], [1]])))
+                                   .reshape(-1))
+        here, there = values.reshape(-1, 2, 3 * n_cells).unbind(1)
+        total = total + 3.0 * (there - here).square().mean()
+    return total
+
+
+def test_total_variation_of_stored_grids_takes_the_same_cells_and_neighbours():
+    """On grids of unequal sides, stored depth fastest: the same estimate, to the bit, as the
+    same random cells and their +z, +y, +x neighbours of the [D, H, W] views."""
+    field = FastField(FastConfig(resolutions=((5, 7, 9), (11, 6, 4))))
+    with torch.no_grad():
+        for grid in field.grids:
+            grid.normal_(0.0, 1.0, generator=torch.Generator().manual_seed(4))
+    got = field.total_variation(500, torch.Generator().manual_seed(5))
+    want = _total_variation_of_the_views(field, 500, torch.Generator().manual_seed(5))
+    torch.testing.assert_close(got, want, atol=0, rtol=0)
+
+
 def test_total_variation_estimates_the_grid_smoothness():
     """A constant grid has none; on rough random grids the random-cell estimate matches the
     full sum (rtol 2 %: 2^16 cells per level), and its gradient reaches every level."""
@@ -369,10 +421,11 @@ def test_total_variation_weight_smooths_cells_no_ray_constrains():
     assert _exact_total_variation(smooth) < 0.5 * _exact_total_variation(plain)
 
 
-def test_the_occupancy_update_scores_each_cell_at_its_point_read_x_fastest():
-    """update_occupancy evaluates its one random point a cell with x varying fastest (the
-    grids' fastest axis, so neighbouring points read neighbouring memory) and files each σ
-    under its own cell: cell (i, j, k) gets σ at (i, j, k) + its jitter, drawn in cell order."""
+def test_the_occupancy_update_scores_each_cell_at_its_point_read_z_fastest():
+    """update_occupancy evaluates its one random point a cell with z varying fastest (the
+    stored grids' fastest axis, so neighbouring points read neighbouring memory) and files
+    each σ under its own cell: cell (i, j, k) gets σ at (i, j, k) + its jitter, drawn in cell
+    order."""
     G = 8
     field = FastField(FastConfig(resolutions=(8,), occupancy_resolution=G))
     calls = []
@@ -385,7 +438,8 @@ def test_the_occupancy_update_scores_each_cell_at_its_point_read_x_fastest():
     field.density = density
     field.update_occupancy(threshold=0.0, decay=0.0, generator=torch.Generator().manual_seed(3))
     cells = ((field.normalise(calls[0][:3]) + 1.0) / 2.0 * G).floor().long()
-    assert cells.tolist() == [[0, 0, 0], [1, 0, 0], [2, 0, 0]]  # x fastest
+    assert field.grid_views()[0].stride()[2:] == (1, 8, 64)  # z, y, x: z fastest in memory
+    assert cells.tolist() == [[0, 0, 0], [0, 0, 1], [0, 0, 2]]  # z fastest
     index = torch.stack(torch.meshgrid(*[torch.arange(G)] * 3, indexing="ij"), -1)
     jitter = torch.rand((G ** 3, 3), generator=torch.Generator().manual_seed(3)).reshape(G, G, G, 3)
     points = ((index + jitter) / G * 2.0 - 1.0) * field.half_extent + field.center

@@ -8,6 +8,7 @@ from train.checkpoint import build_model, load_checkpoint
 from train.data import load_scene
 from train.fast import FastField
 from train.fit_scene import train_scene, write_scene_outputs
+from train.grid_gradient import grid_view
 from train.models import NerfConfig
 from train.presets import ScenePreset, get_preset
 
@@ -64,6 +65,45 @@ def test_fast_preset_trains_end_to_end_at_32px(tmp_path):
     assert isinstance(model, FastField)
     assert torch.equal(model.occupancy, result.model.occupancy)
     assert 0 < model.occupancy.float().mean() < 0.5
+
+
+def test_a_format_1_checkpoint_reads_and_resumes_as_its_format_2_self(tmp_path):
+    """Format 1 stored a fast field's grids [1, C, D, H, W] (and so their Adam moments);
+    format 2 stores them depth fastest. The same run written the old way loads to the same
+    weights and optimiser state, to the bit, and resumes to the same model; the procedural
+    scene's grids are cubes, so only the format can tell the two layouts apart."""
+    scene = load_scene("procedural", size=24)
+    preset = get_preset("fast").replace(iterations=4, eval_every=4, rays_per_batch=256,
+                                        n_samples=32)
+    (tmp_path / "new").mkdir()
+    train_scene(scene, preset, out_dir=tmp_path / "new", progress=False)
+    new = load_checkpoint(tmp_path / "new" / "checkpoint.pt")
+    assert new["format"] == 2
+    shapes = {tuple(t.shape) for name, t in new["state_dict"].items() if name.startswith("grids.")}
+    assert all(shape[2] == shape[3] == shape[4] for shape in shapes)  # cubes
+
+    def as_format_1(t):
+        return grid_view(t).contiguous() if torch.is_tensor(t) and t.dim() == 5 else t
+
+    old = {**new, "format": 1,
+           "state_dict": {name: as_format_1(t) for name, t in new["state_dict"].items()},
+           "optimizer": {**new["optimizer"], "state": {
+               index: {key: as_format_1(t) for key, t in state.items()}
+               for index, state in new["optimizer"]["state"].items()}}}
+    (tmp_path / "old").mkdir()
+    torch.save(old, tmp_path / "old" / "checkpoint.pt")
+    read = load_checkpoint(tmp_path / "old" / "checkpoint.pt")
+    assert read["format"] == 2 and read["state_dict"].keys() == new["state_dict"].keys()
+    for name, t in new["state_dict"].items():
+        assert torch.equal(read["state_dict"][name], t), name
+    for index, state in new["optimizer"]["state"].items():
+        for key, t in state.items():
+            assert torch.equal(read["optimizer"]["state"][index][key], t), (index, key)
+    resumed = [train_scene(scene, preset.replace(iterations=6), out_dir=tmp_path / run,
+                           resume=tmp_path / run / "checkpoint.pt", progress=False).model
+               for run in ("new", "old")]
+    for a, b in zip(*(model.state_dict().values() for model in resumed)):
+        assert torch.equal(a, b)
 
 
 def test_the_checkpoint_and_the_held_out_renders_take_the_render_samples(scene32, tmp_path,

@@ -138,7 +138,7 @@ def test_render_rays_reports_distortion_only_when_asked():
 
 def test_per_axis_grids_have_their_shapes_and_box_resolutions_follow_pixels():
     field = FastField(FastConfig(resolutions=(4, (6, 5, 3))))
-    assert [tuple(g.shape[2:]) for g in field.grids] == [(4, 4, 4), (3, 5, 6)]  # (z, y, x)
+    assert [tuple(g.shape[2:]) for g in field.grid_views()] == [(4, 4, 4), (3, 5, 6)]  # (z, y, x)
     assert float(field.total_variation(64).detach()) >= 0
     levels = box_resolutions((1.5, 1.25, 1.0), 80, 100, 32, levels=3)
     assert levels[0] == (16, 16, 16)
