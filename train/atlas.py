@@ -39,28 +39,35 @@ def pair_atlas(tiles: torch.Tensor, H: int) -> torch.Tensor:
     return torch.cat((tiles[:, :, :-H], tiles[:, :, H:]), dim=1)
 
 
-def build_atlas(grid: torch.Tensor) -> torch.Tensor:
+def build_atlas(grid: torch.Tensor, band: int = 16) -> torch.Tensor:
     """`pair_atlas(tile_grid(grid), H)` to the bit, written straight into the atlas: a zeroed
     [1, 2C, 2^a, 2^b] and each row of tiles copied in once, where the tiles, their padding and
     the two halves' concatenation were three copies of a grid level's size and more, a fixed
     cost of every evaluation (`bench/bench_atlas.py`, BENCHMARKS.md "Session 28"). What a
     trained model's renders in torch look the grids up through (`FastField`); the exported
-    graph keeps pair_atlas, ops onnxruntime folds at load."""
+    graph keeps pair_atlas, ops onnxruntime folds at load.
+
+    grid may be a view of any strides (the fast field's stored grids are depth fastest:
+    `train.grid_gradient.grid_view`): it is read a band of `band` rows of H at a time, each
+    band made contiguous first, so that its transposing copy stays in the cache
+    (BENCHMARKS.md, "Session 30")."""
     C, D, H, W = grid.shape[1:]
     down, across = atlas_tiles((D, H, W))
     _, rows, width = atlas_shape((D, H, W), C)
     atlas = grid.new_zeros(1, 2 * C, rows, width)
-    # channels 0…C−1: tile rows 0 … down (tile_grid's, as far as the atlas holds them);
-    # C…2C−1: rows 1 … down, the slice after each tile
-    for half, first, count in ((0, 0, down + 1), (1, 1, down)):
-        for r in range(count):
-            height = min(H, rows - r * H)
-            if height <= 0:
-                break
-            index = torch.tensor([min(j * down + first + r, D - 1) for j in range(across)])
-            tiles = grid[0, :, index, :height].permute(0, 2, 1, 3)  # [C, height, across, W]
-            atlas[0, half * C:(half + 1) * C, r * H:r * H + height, :across * W] \
-                .unflatten(2, (across, W)).copy_(tiles)
+    for top in range(0, H, band):
+        block = grid[0, :, :, top:top + band].contiguous()  # [C, D, band, W]
+        # channels 0…C−1: tile rows 0 … down (tile_grid's, as far as the atlas holds them);
+        # C…2C−1: rows 1 … down, the slice after each tile
+        for half, first, count in ((0, 0, down + 1), (1, 1, down)):
+            for r in range(count):
+                bottom = min(top + band, H, rows - r * H)  # the atlas may end inside a tile
+                if bottom <= top:
+                    break
+                index = torch.tensor([min(j * down + first + r, D - 1) for j in range(across)])
+                tiles = block[:, index, :bottom - top].permute(0, 2, 1, 3)  # [C, h, across, W]
+                atlas[0, half * C:(half + 1) * C, r * H + top:r * H + bottom, :across * W] \
+                    .unflatten(2, (across, W)).copy_(tiles)
     return atlas
 
 

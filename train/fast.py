@@ -182,8 +182,7 @@ class FastField(nn.Module):
         key = tuple((g.data_ptr(), g._version) for g in self.grids)
         if self._atlas_cache is None or self._atlas_cache[0] != key:
             self._atlas_cache = None  # free the old atlases before building the new
-            self._atlas_cache = (key, [build_atlas(unstored_grid(g.detach()))
-                                       for g in self.grids])
+            self._atlas_cache = (key, [build_atlas(v.detach()) for v in self.grid_views()])
         return self._atlas_cache[1]
 
     def store_tiles_for_export(self) -> None:

@@ -256,10 +256,15 @@ def test_build_atlas_writes_pair_atlas_of_tile_grid_to_the_bit(shape):
     """build_atlas (a trained field's renders) is pair_atlas(tile_grid(grid)) (the exported
     graph's), texel for texel: the padding's zeros, the tiles, and the part of the row of tiles
     after the last pair that the atlas' power-of-two height keeps ((2, 5, 7): 3 of its 5
-    rows)."""
+    rows), read in bands of rows (1, 2, 16: a band's end inside a tile and at H), from the
+    grid as it is or from a stored grid's view (depth fastest, `grid_view`)."""
     grid = torch.randn(1, 3, *shape, generator=torch.Generator().manual_seed(sum(shape)))
     expected = pair_atlas(tile_grid(grid), shape[1])
-    torch.testing.assert_close(build_atlas(grid), expected, atol=0, rtol=0)
+    view = grid_view(stored_grid(grid))
+    assert torch.equal(view, grid) and view.stride()[2] == 1
+    for band in (1, 2, 16):
+        for source in (grid, view):
+            torch.testing.assert_close(build_atlas(source, band), expected, atol=0, rtol=0)
 
 
 def test_the_atlas_lookup_equals_the_3d_lookup():
