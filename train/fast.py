@@ -32,7 +32,7 @@ from export.format.scene_model import SceneModel
 from train.atlas import atlas_lookup, build_atlas, pair_atlas, tile_grid
 from train.encoding import encoded_dim, positional_encoding
 from train.grid_gradient import (GridGradients, GridLookup, grid_view, per_thread,
-                                 stored_coordinates, stored_grid, unstored_grid)
+                                 stored_coordinates, stored_grid)
 from train.rendering import RenderResult
 from train.scene_model import sample_along_rays
 
@@ -191,10 +191,9 @@ class FastField(nn.Module):
         onnxruntime builds the atlases from them once, when it loads the model (a Pad, a
         Slice pair and a Concat a level, folded: fern's 900 s model opens in ~2.5 s
         instead of 1, or ~6 s with the tiling itself in the graph)."""
-        for level, g in enumerate(self.grids):
+        for level, g in enumerate(self.grid_views()):
             self.register_buffer(f"export_tiles_{level}",
-                                 tile_grid(unstored_grid(g.detach())).contiguous(),
-                                 persistent=False)
+                                 tile_grid(g.detach().contiguous()).contiguous(), persistent=False)
 
     def grid_views(self) -> list[torch.Tensor]:
         """Each grid level [1, C, D, H, W] in grid_sample's order (z, y, x): views of the

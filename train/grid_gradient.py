@@ -18,8 +18,8 @@ def stored_grid(grid: torch.Tensor) -> torch.Tensor:
     """[1, C, W, H, D]: a grid level [1, C, D, H, W] (grid_sample's order: z, y, x) as the
     fast field stores it, x slowest and z fastest. A forward scene's ray marches along z (its
     NDC depth), so a ray's samples read neighbouring memory instead of slices a whole H·W
-    apart, and a fern step is ~5 % cheaper (BENCHMARKS.md, "Session 30"). The transpose is
-    its own inverse: `grid_view` is the same swap."""
+    apart: fern's finest level is looked up 1.5× faster, a step a few % cheaper (BENCHMARKS.md,
+    "Session 30"). The transpose is its own inverse: `grid_view` is the same swap."""
     return grid.transpose(2, 4).contiguous()
 
 
@@ -27,16 +27,6 @@ def grid_view(stored: torch.Tensor) -> torch.Tensor:
     """[1, C, D, H, W], grid_sample's order: a stored grid (`stored_grid`) seen as its
     levels' shapes, the atlases and the tests know them (a view, no copy)."""
     return stored.transpose(2, 4)
-
-
-def unstored_grid(stored: torch.Tensor, rows: int = 16) -> torch.Tensor:
-    """`grid_view(stored)` copied into a contiguous [1, C, D, H, W] (what `train.atlas` and
-    the export tile), a few rows of H at a time: each block's transpose stays in the cache,
-    faster than `.contiguous()` of the view (BENCHMARKS.md, "Session 30")."""
-    out = stored.new_empty(grid_view(stored).shape)
-    for h in range(0, stored.shape[3], rows):
-        out[0, :, :, h:h + rows].copy_(stored[0, :, :, h:h + rows].permute(0, 3, 2, 1))
-    return out
 
 
 def stored_coordinates(x: torch.Tensor) -> torch.Tensor:

@@ -9,8 +9,7 @@ from train.atlas import atlas_lookup, atlas_tiles, build_atlas, pair_atlas, tile
 from train.data import load_scene
 from train.fast import FastConfig, FastField, render_rays
 from train.fit_scene import train_scene
-from train.grid_gradient import (SCATTER_CELLS_PER_POINT, GridGradients, grid_view, stored_grid,
-                                 unstored_grid)
+from train.grid_gradient import SCATTER_CELLS_PER_POINT, GridGradients, grid_view, stored_grid
 from train.presets import get_preset
 from train.rendering import volumetric_rendering
 from train.sampling import stratified_sampling
@@ -350,8 +349,8 @@ def _exact_total_variation(field):
 def test_the_grids_are_stored_depth_fastest_and_read_as_grid_sample_reads_their_views():
     """A grid level is stored [1, C, W, H, D] (z fastest in memory); the training lookup of
     the stored grids gives grid_sample's values of their [1, C, D, H, W] views at the points
-    as they are (x → W, y → H, z → D); the view, its copy and the store are one another's
-    inverses, to the bit."""
+    as they are (x → W, y → H, z → D); the view and the store are one another's inverses, to
+    the bit."""
     field = FastField(FastConfig(resolutions=((5, 7, 9), (11, 6, 4)), features=3))
     with torch.no_grad():
         for grid in field.grids:
@@ -359,7 +358,6 @@ def test_the_grids_are_stored_depth_fastest_and_read_as_grid_sample_reads_their_
     for grid, view, (x, y, z) in zip(field.grids, field.grid_views(), field.config.resolutions):
         assert grid.is_contiguous() and grid.shape == (1, 3, x, y, z)
         assert view.shape == (1, 3, z, y, x) and view.stride()[2] == 1
-        assert torch.equal(unstored_grid(grid), view) and unstored_grid(grid).is_contiguous()
         assert torch.equal(stored_grid(view), grid) and torch.equal(grid_view(grid), view)
     x = torch.rand(3_000, 3, generator=torch.Generator().manual_seed(2)) * 2.4 - 1.2
     expected = torch.cat([F.grid_sample(view.detach(), x[None, :, None, None], mode="bilinear",
