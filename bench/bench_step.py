@@ -164,14 +164,14 @@ def compare_layouts(step, state, iteration: int, args) -> tuple[list, list]:
 
     def use(name):
         def apply():
-            if layout[0] != name:  # the same transpose both ways (`stored_grid`)
+            if layout[0] != name:  # `stored_grid` is its own inverse: one swap both ways
                 for grid in model.grids:
-                    grid.data = grid.data.transpose(2, 4).contiguous()
+                    grid.data = gradient.stored_grid(grid.data)
                     grid.grad = None
                     moments = optimizer.state.get(grid, {})
                     for key in ("exp_avg", "exp_avg_sq"):
                         if key in moments:
-                            moments[key] = moments[key].transpose(2, 4).contiguous()
+                            moments[key] = gradient.stored_grid(moments[key])
                 model.grid_gradients = gradient.GridGradients(model.grids)
                 layout[0] = name
             for module in (fast, gradient):

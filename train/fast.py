@@ -263,8 +263,9 @@ class FastField(nn.Module):
         """
         total = 0.0
         for g in self.grids:
-            D, H, W = grid_view(g).shape[-3:]
-            step = torch.tensor(grid_view(g).stride()[-3:])  # a cell's successor along z, y, x
+            view = grid_view(g)
+            D, H, W = view.shape[-3:]
+            step = torch.tensor(view.stride()[-3:])  # a cell's successor along z, y, x
             flat = g.reshape(g.shape[1], -1)  # [features, cells] as stored
             # per axis: cells whose coordinate along it has a successor (< size − 1)
             limit = torch.tensor([float(D), float(H), float(W)]).repeat(3, 1)[..., None]
