@@ -68,8 +68,13 @@ def one(data: Path, downscale: int, budget: float, overwrite: bool, snapshot_eve
     result = json.loads((folder / "eval_test" / "metrics.json").read_text())
     row = [data.name, f"images_{downscale}", f"{budget:g} s", " ".join(train_args) or "-",
            metrics.get("iterations", "?"), round(wall), f"{100 * (wall / budget - 1):+.1f}%",
-           len(result["per_view"]), result["psnr"], result["ssim"]]
+           len(result["per_view"]), result["psnr"], ssim(result["ssim"])]
     return row, curve
+
+
+def ssim(value: float) -> str:
+    """SSIM to 4 places: the table's 2 showed session 31's 0.7953 as the goal's "0.80"."""
+    return f"{value:.4f}"
 
 
 def finished_curve(folder: Path) -> list:
@@ -85,7 +90,7 @@ def finished_curve(folder: Path) -> list:
 
 def curve_table(curve: list) -> str:
     return table(["seconds", "iteration", "test PSNR", "test SSIM"],
-                 [[round(c[0]), c[1], c[2], c[3]] for c in curve])
+                 [[round(c[0]), c[1], c[2], ssim(c[3])] for c in curve])
 
 
 def main() -> int:
