@@ -15,8 +15,10 @@ their Adam moments; a format 1 checkpoint's grids are transposed so when it is r
 
 from __future__ import annotations
 
+import itertools
 import os
 import shutil
+import threading
 from dataclasses import fields
 from pathlib import Path
 
@@ -49,7 +51,8 @@ def save_checkpoint(
     optimizer: torch.optim.Optimizer | None = None,
     extra: dict | None = None,
 ) -> None:
-    """Write atomically: a crash mid-save never leaves a truncated checkpoint behind."""
+    """Write atomically: a crash mid-save never leaves a truncated checkpoint behind. The
+    checkpoint it replaces is deleted by a thread (`_set_aside`), not by the caller."""
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}")
     payload = {
@@ -64,13 +67,60 @@ def save_checkpoint(
         "producer": producer(),
         **(extra or {}),
     }
-    with atomic_path(path) as tmp:
-        try:
-            torch.save(payload, tmp)
-        except RuntimeError as error:  # torch's zip writer: "[enforce fail at ...]" on ENOSPC
-            free = shutil.disk_usage(Path(tmp).parent).free
-            raise UserError(f"{path}: cannot write the checkpoint (disk full? {free} bytes "
-                            f"free: {str(error).splitlines()[0][:80]})") from None
+    old = None
+    try:
+        with atomic_path(path) as tmp:
+            try:
+                torch.save(payload, tmp)
+            except RuntimeError as error:  # torch's zip writer: "[enforce fail at ...]" on ENOSPC
+                free = shutil.disk_usage(Path(tmp).parent).free
+                raise UserError(f"{path}: cannot write the checkpoint (disk full? {free} bytes "
+                                f"free: {str(error).splitlines()[0][:80]})") from None
+            old = _set_aside(Path(path))
+    except BaseException:
+        if old is not None:  # the rename failed: the old checkpoint is still `path`
+            old.unlink(missing_ok=True)
+        raise
+    if old is not None:
+        removal = threading.Thread(target=old.unlink, kwargs={"missing_ok": True},
+                                   name="remove the replaced checkpoint")
+        removal.start()
+        _REMOVALS.append(removal)
+
+
+_ASIDE = itertools.count()
+_REMOVALS: list[threading.Thread] = []
+
+
+def finish_removals() -> None:
+    """Wait until the checkpoints that saves replaced are gone (`save_checkpoint`): a run
+    ends with only its own files in its folder."""
+    while _REMOVALS:
+        _REMOVALS.pop().join()
+
+
+def _set_aside(path: Path) -> Path | None:
+    """A second name (hard link) for the checkpoint at `path` that is about to be replaced, or
+    None (no file there, or no hard links on this file system). With it the rename does not
+    free the old file's blocks itself: fern's 690 MB took 0.2–0.4 s of each save, now a
+    thread's (BENCHMARKS.md, "Session 31"). The name is one a run's start sweeps up
+    (`.checkpoint.*.pt`) if a kill leaves it behind; a thread that is not a daemon finishes
+    before the process exits."""
+    if not path.is_file():
+        return None
+    aside = path.with_name(f".{path.stem}.replaced-{os.getpid()}-{next(_ASIDE)}{path.suffix}")
+    try:
+        os.link(path, aside)
+    except OSError:
+        return None
+    return aside
+
+
+def all_finite(tensor: torch.Tensor) -> bool:
+    """Whether every entry of `tensor` is finite. One sum first (NaN and ±inf carry through
+    it): fern's 57 M grid entries in ~10 ms against 0.1 s for `isfinite(...).all()`, which runs
+    only when the sum is not finite (finite values whose sum overflows)."""
+    return bool(torch.isfinite(tensor.sum())) or bool(torch.isfinite(tensor).all())
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
@@ -141,7 +191,7 @@ def build_model(payload: dict, path: str | os.PathLike = "checkpoint") -> torch.
     except RuntimeError as error:
         raise UserError(f"{path}: weights do not match the model config ({str(error)[:100]})") from None
     for name, tensor in model.state_dict().items():
-        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+        if tensor.is_floating_point() and not all_finite(tensor):
             raise UserError(f"{path}: weight {name} holds NaN or infinite values (a diverged "
                             f"run); retrain, e.g. with a smaller --lr")
     return model.eval()

@@ -18,7 +18,8 @@ import torch
 
 import train.fit_scene as fit_scene
 from export.format.errors import UserError
-from train.checkpoint import build_model, load_checkpoint, save_checkpoint
+import train.checkpoint as checkpoint
+from train.checkpoint import all_finite, build_model, load_checkpoint, save_checkpoint
 from train.cli import main
 from train.data import load_scene, save_course_npz
 from train.fit_scene import train_scene
@@ -194,6 +195,68 @@ def test_nan_weights_are_refused_by_every_reader(tmp_path, scene, capsys):
     torch.save(payload, tmp_path / "bad.pt")
     with pytest.raises(UserError, match=f"bad.pt: weight {name}"):
         build_model(load_checkpoint(tmp_path / "bad.pt"), tmp_path / "bad.pt")
+
+
+def test_all_finite_is_isfinite_all_however_the_sum_turns_out():
+    big = torch.full((4,), 3e38)  # finite, but their sum overflows to inf
+    cases = {"finite": torch.randn(1000), "overflowing sum": big, "one nan": torch.tensor(
+        [1.0, float("nan")]), "one inf": torch.tensor([float("inf"), 0.0]), "inf and -inf":
+        torch.tensor([float("inf"), -float("inf")]), "empty": torch.zeros(0)}
+    for name, tensor in cases.items():
+        assert all_finite(tensor) == bool(torch.isfinite(tensor).all()), name
+
+
+class _Deferred:
+    """A threading.Thread stand-in that runs its target only when joined: what a removal
+    still running looks like."""
+    def __init__(self, target, args=(), kwargs=None, name=None):
+        self.run = lambda: target(*args, **(kwargs or {}))
+
+    def start(self):
+        pass
+
+    def join(self):
+        self.run()
+
+
+def test_a_replaced_checkpoint_is_removed_off_the_main_thread_and_gone_when_the_run_ends(
+        tmp_path, scene, monkeypatch):
+    monkeypatch.setattr(checkpoint.threading, "Thread", _Deferred)
+    result = train_scene(scene, _preset(iterations=2), progress=False)
+    path = tmp_path / "checkpoint.pt"
+    for iteration in (1, 2):
+        save_checkpoint(path, kind="nerf", model=result.model, render_config={},
+                        iteration=iteration)
+    snapshot = tmp_path / "snapshot.pt"  # another name of the second checkpoint (a bench's)
+    os.link(path, snapshot)
+    save_checkpoint(path, kind="nerf", model=result.model, render_config={}, iteration=3)
+    aside = sorted(p.name for p in tmp_path.glob(".checkpoint.*.pt"))
+    assert len(aside) == 2  # the first two, their removal pending
+    checkpoint.finish_removals()
+    assert sorted(os.listdir(tmp_path)) == ["checkpoint.pt", "snapshot.pt"]
+    assert load_checkpoint(path)["iteration"] == 3
+    assert load_checkpoint(snapshot)["iteration"] == 2  # untouched
+    out = tmp_path / "run"  # a run's saves replace its checkpoint at every evaluation
+    out.mkdir()
+    train_scene(scene, _preset(iterations=6), out_dir=out, progress=False)
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt"]
+
+
+def test_a_failed_rename_keeps_the_old_checkpoint_and_leaves_no_second_name(
+        tmp_path, scene, monkeypatch):
+    result = train_scene(scene, _preset(iterations=2), progress=False)
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, kind="nerf", model=result.model, render_config={}, iteration=1)
+
+    def refuse(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(UserError, match="checkpoint.pt: cannot write"):
+        save_checkpoint(path, kind="nerf", model=result.model, render_config={}, iteration=2)
+    checkpoint.finish_removals()
+    assert os.listdir(tmp_path) == ["checkpoint.pt"]
+    assert load_checkpoint(path)["iteration"] == 1
 
 
 def test_a_collapse_stops_training_with_what_to_change(tmp_path, scene, monkeypatch):
