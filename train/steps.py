@@ -18,7 +18,7 @@ ranks before the step, and rank 0 re-estimates the occupancy grid for all of the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -86,6 +86,9 @@ class TrainState:
     scene_model: SceneModel | None = None
     """How the rays are warped before sampling (`train.scene_model`); `origins` and
     `directions` are the world rays, warped batch by batch (None: not at all)."""
+    ray_orders: dict[int, tuple[torch.Tensor, int]] = field(default_factory=dict)
+    """Each ray stream's permutation of the rays it draws from and how far it has drawn
+    (`_draw`)."""
 
 
 def make_state(scene: Scene, train_idx: np.ndarray, model: torch.nn.Module,
@@ -146,13 +149,36 @@ def _fast_ray_pool(images, background, preset: ScenePreset, generator: torch.Gen
 
 def _draw(state: TrainState, high: int) -> torch.Tensor:
     """This rank's share of the ray batch: indices in [0, high), rays_per_batch // ranks
-    from each of its ray streams."""
+    from each of its ray streams, without replacement: each stream walks a random permutation
+    of [0, high) and draws a fresh one when it is used up, so an epoch shows every ray once.
+
+    Drawn with replacement instead (`torch.randint`), 900 s of fern (~1.6 epochs) never show
+    a fifth of the pixels (e^−1.6) and show others three times or more, while the finest grid
+    has a cell per pixel: at the same 1500 steps +0.07 dB and +0.004 SSIM on fern's test views
+    (BENCHMARKS.md, "Session 31"). A resumed run starts a new permutation."""
     streams = state.ray_streams or [state.generator]
     share = state.preset.rays_per_batch // (state.world.size * len(streams))
     if share < 1:
         raise ValueError(f"--rays-per-batch {state.preset.rays_per_batch}: fewer rays than "
                          f"ranks ({state.world.size * len(streams)})")
-    return torch.cat([torch.randint(0, high, (share,), generator=g) for g in streams])
+    return torch.cat([_walk(state.ray_orders, stream, generator, high, share)
+                      for stream, generator in enumerate(streams)])
+
+
+def _walk(orders: dict, stream: int, generator: torch.Generator, high: int,
+          count: int) -> torch.Tensor:
+    """The next `count` indices of `stream`'s permutation of [0, high) (`orders`: stream ->
+    (permutation, drawn so far)), continued into a fresh permutation at its end."""
+    parts = []
+    while count > 0:
+        order, drawn = orders.get(stream, (None, 0))
+        if order is None or order.shape[0] != high or drawn == high:
+            order, drawn = torch.randperm(high, generator=generator, dtype=torch.int32), 0
+        part = order[drawn:drawn + count]
+        orders[stream] = (order, drawn + part.shape[0])
+        parts.append(part.long())
+        count -= part.shape[0]
+    return torch.cat(parts)
 
 
 def whole_image_step(state: TrainState, iteration: int) -> float:

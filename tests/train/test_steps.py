@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from train import fit_scene
+from train import fit_scene, steps
 from train.data import load_scene
 from train.fast import FastConfig
 from train.fit_scene import train_scene
@@ -12,7 +12,7 @@ from train.models import NerfConfig
 from train.optim import make_optimizer
 from train.presets import ScenePreset, get_preset
 from train.steps import (choose_step, fast_field_step, make_state, ray_batch_step,
-                         whole_image_step, _fast_ray_pool)
+                         whole_image_step, _draw, _fast_ray_pool)
 
 NERF = ScenePreset(name="t", model=NerfConfig(width=32, color_width=16), iterations=6, lr=5e-3,
                    n_samples=12, perturb=True, eval_every=3, seed=3)
@@ -46,12 +46,23 @@ def scene16():
     return load_scene("procedural", size=16)
 
 
+def _with_replacement(state, high):
+    """The ray batches as the loop before the split drew them (until session 31: torch.randint
+    from each stream, with replacement)."""
+    streams = state.ray_streams or [state.generator]
+    share = state.preset.rays_per_batch // (state.world.size * len(streams))
+    return torch.cat([torch.randint(0, high, (share,), generator=g) for g in streams])
+
+
 @pytest.mark.parametrize("name", list(STRATEGIES))
 def test_fixed_seed_run_matches_the_loop_before_the_split(scene16, name, monkeypatch):
     """The same seed gives the same losses and parameters as the old interleaved loop
-    (tolerances below): the split into step functions kept every random draw in its place."""
+    (tolerances below): the split into step functions kept every random draw in its place.
+    The ray batches are drawn as that loop drew them (`_with_replacement`); how they are drawn
+    now is `test_rays_are_drawn_without_replacement_a_permutation_an_epoch`."""
     losses = []
     chosen = fit_scene.choose_step
+    monkeypatch.setattr(steps, "_draw", _with_replacement)
 
     def recording(preset):
         step = chosen(preset)
@@ -69,6 +80,26 @@ def test_fixed_seed_run_matches_the_loop_before_the_split(scene16, name, monkeyp
     np.testing.assert_allclose(result.test_psnr, expected_psnr, atol=0, rtol=1e-5)
     np.testing.assert_allclose(float(params.sum()), expected_sum, atol=0.05, rtol=0)
     np.testing.assert_allclose(float(params.square().sum()), expected_sumsq, atol=0, rtol=1e-5)
+
+
+@pytest.mark.parametrize("pool, batch", [(12, 4), (10, 4), (7, 16)])
+def test_rays_are_drawn_without_replacement_a_permutation_an_epoch(pool, batch):
+    """Each stream walks its own permutation of the pool, continued into a fresh one at its
+    end: every `pool` consecutive draws of a stream hold every ray once, whatever the batch
+    size (one smaller or larger than the pool, a pool it does not divide)."""
+    streams = [torch.Generator().manual_seed(seed) for seed in (5, 6)]
+    state = steps.TrainState(
+        model=None, optimizer=None, preset=FAST.replace(rays_per_batch=2 * batch),
+        generator=streams[0], device=torch.device("cpu"), near=0.0, far=1.0, H=1, W=1,
+        intrinsics=None, poses=None, images=None, background=None, ray_streams=streams)
+    draws = torch.stack([_draw(state, pool) for _ in range(3 * pool)])  # [draws, 2 · batch]
+    assert draws.dtype == torch.int64
+    for stream in range(2):
+        walk = draws[:, stream * batch:(stream + 1) * batch].reshape(-1)
+        for epoch in walk[: len(walk) // pool * pool].reshape(-1, pool):
+            assert sorted(epoch.tolist()) == list(range(pool))
+    first, second = draws[:, :batch].reshape(-1), draws[:, batch:].reshape(-1)
+    assert not torch.equal(first, second)  # the streams' own orders
 
 
 def test_choose_step_follows_the_preset():
