@@ -154,8 +154,9 @@ def _draw(state: TrainState, high: int) -> torch.Tensor:
 
     Drawn with replacement instead (`torch.randint`), 900 s of fern (~1.6 epochs) never show
     a fifth of the pixels (e^−1.6) and show others three times or more, while the finest grid
-    has a cell per pixel: at the same 1500 steps +0.07 dB and +0.004 SSIM on fern's test views
-    (BENCHMARKS.md, "Session 31"). A resumed run starts a new permutation."""
+    has a cell per pixel: at the same 1500 steps +0.07 dB and +0.004 SSIM on fern's test views,
+    in 900 s 25.62 dB / 0.808 against 25.33 / 0.795 (BENCHMARKS.md, "Session 31"). A resumed
+    run starts a new permutation."""
     streams = state.ray_streams or [state.generator]
     share = state.preset.rays_per_batch // (state.world.size * len(streams))
     if share < 1:
