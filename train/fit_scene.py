@@ -441,40 +441,38 @@ def train_scene(
         run.record(0, mean, per_view)
     bar = _progress_bar(run, preset, time_budget, progress)
     renders, iteration, last, first_step_at = [], run.start_iteration, False, run.elapsed()
-    try:
-        with StopSignals() as stop:
-            for iteration in range(run.start_iteration + 1, preset.iterations + 1):
-                loss = step(state, iteration)
-                if not math.isfinite(loss):
-                    raise UserError(f"the training loss became {loss} at iteration {iteration} "
-                                    f"(try a smaller --lr); training stopped, {run.kept()}")
-                now = run.elapsed()
-                periodic = iteration % preset.eval_every == 0 and run.may_evaluate(now)
-                final, stale, reserve = run.closing(now, iteration, time_budget, periodic)
-                elapsed, signum, periodic, reserve, stale = distributed.from_main(
-                    world, now, stop.signum or 0, periodic or stale, reserve, stale)
-                stop.signum = int(signum) or None
-                anneal_learning_rate(state, iteration, elapsed, time_budget)
-                out_of_time = (time_budget is not None and elapsed + reserve >= time_budget
-                               and not stale)
-                reached = False
-                last = iteration == preset.iterations or out_of_time
-                if periodic or last:
-                    renders, reached = run.evaluate_at(iteration, target_psnr, world,
-                                                       stride=final if last else None)
-                elif time.perf_counter() - run.saved_at >= checkpoint_every:
-                    run.save(iteration)
-                _show(bar, run, iteration, loss, time_budget)
-                if stop.signum is not None:
-                    run.save(iteration)
-                    bar.close()
-                    raise TrainingInterrupted(stop.signum, iteration, run.checkpoint)
-                if out_of_time or reached:
-                    break
-        bar.close()
-        mean, per_view, renders = _last_evaluation(run, renders, iteration, time_budget, main, last)
-    finally:
-        finish_removals()  # the checkpoints the saves replaced
+    with StopSignals() as stop:
+        for iteration in range(run.start_iteration + 1, preset.iterations + 1):
+            loss = step(state, iteration)
+            if not math.isfinite(loss):
+                raise UserError(f"the training loss became {loss} at iteration {iteration} "
+                                f"(try a smaller --lr); training stopped, {run.kept()}")
+            now = run.elapsed()
+            periodic = iteration % preset.eval_every == 0 and run.may_evaluate(now)
+            final, stale, reserve = run.closing(now, iteration, time_budget, periodic)
+            elapsed, signum, periodic, reserve, stale = distributed.from_main(
+                world, now, stop.signum or 0, periodic or stale, reserve, stale)
+            stop.signum = int(signum) or None
+            anneal_learning_rate(state, iteration, elapsed, time_budget)
+            out_of_time = (time_budget is not None and elapsed + reserve >= time_budget
+                           and not stale)
+            reached = False
+            last = iteration == preset.iterations or out_of_time
+            if periodic or last:
+                renders, reached = run.evaluate_at(iteration, target_psnr, world,
+                                                   stride=final if last else None)
+            elif time.perf_counter() - run.saved_at >= checkpoint_every:
+                run.save(iteration)
+            _show(bar, run, iteration, loss, time_budget)
+            if stop.signum is not None:
+                run.save(iteration)
+                bar.close()
+                raise TrainingInterrupted(stop.signum, iteration, run.checkpoint)
+            if out_of_time or reached:
+                break
+    bar.close()
+    mean, per_view, renders = _last_evaluation(run, renders, iteration, time_budget, main, last)
+    finish_removals()  # the checkpoints the saves replaced (an error's exit joins them too)
     seconds = run.elapsed()
     state.model.eval()
     return SceneFitResult(model=state.model.cpu(), test_psnr=mean, per_view=per_view,
