@@ -243,11 +243,23 @@ class FastField(nn.Module):
         """(rgb [n, 3], σ [n]); features: the grid features at the points, if known."""
         x = self.normalise(points)
         sigma, geo, _ = self._density(x, features)
-        unit = directions / torch.linalg.vector_norm(directions, dim=-1, keepdim=True)
-        h = torch.cat((geo, positional_encoding(unit, self.config.dir_frequencies).to(geo.dtype)),
-                      dim=-1)
-        rgb = torch.sigmoid(self.color_net(h).float())
+        first = self.color_net[0]
+        if self.training or torch.is_grad_enabled():
+            h = first(torch.cat((geo, self._encode_directions(directions).to(geo.dtype)), dim=-1))
+        else:  # a trained model's renders and the exported graph: once a ray
+            starts, ray = direction_runs(directions)
+            g = geo.shape[-1]
+            per_ray = F.linear(self._encode_directions(directions.index_select(0, starts))
+                               .to(geo.dtype), first.weight[:, g:], first.bias)
+            # one Gemm with the per-ray part as its C: onnxruntime fuses it with the ReLU
+            h = torch.addmm(per_ray.index_select(0, ray), geo, first.weight[:, :g].t())
+        rgb = torch.sigmoid(self.color_net[1:](h).float())
         return rgb, sigma
+
+    def _encode_directions(self, directions: torch.Tensor) -> torch.Tensor:
+        """γ(d / |d|) [n, 27]: what the colour MLP sees of the view directions [n, 3]."""
+        unit = directions / torch.linalg.vector_norm(directions, dim=-1, keepdim=True)
+        return positional_encoding(unit, self.config.dir_frequencies)
 
     forward = forward_raw
 
@@ -325,6 +337,20 @@ class FastField(nn.Module):
         occupied = F.max_pool3d(occupied[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
         self.occupancy.copy_(occupied if hull is None else occupied & hull)
         return float(self.occupancy.float().mean())
+
+
+def direction_runs(directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(starts [m], ray [n]) of directions [n, 3] taken as runs of equal rows: the index of
+    each run's first row, and each row's run. A ray's samples come one after the other in
+    every renderer (ray-major), so a trained model encodes a direction and applies the colour
+    MLP's first layer to it once a run — once a ray — instead of once a sample: the direction's
+    encoding (normalise, scale, sin, cos, concatenate) was ~20 % of the exact frame's kernel
+    time in onnxruntime (BENCHMARKS.md, "Session 32"). Rows in any other order give runs of
+    one: the same values, no saving."""
+    n = directions.shape[0]
+    before = torch.cat((directions[:1], directions[:-1]))
+    new = (directions != before).any(dim=-1) | (torch.arange(n, device=directions.device) == 0)
+    return torch.nonzero(new).reshape(-1), torch.cumsum(new.long(), 0) - 1
 
 
 def _exclusive_transmittance(tau, is_last, ray_index, n_rays):

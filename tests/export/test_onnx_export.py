@@ -291,6 +291,43 @@ def test_a_fast_field_exports_its_grids_as_atlas_tiles_within_the_parity_contrac
     np.testing.assert_allclose(sigma, sigma_ref.numpy(), atol=ATOL, rtol=RTOL)
 
 
+@pytest.mark.parametrize("chunk", [7, 100_000])
+def test_the_fast_graph_encodes_each_ray_s_direction_once_and_matches_torch(tmp_path_factory,
+                                                                            chunk):
+    """Samples passed ray-major, as every renderer passes them: the exported graph encodes a
+    run of equal directions once (its Sin sees one row a run: the graph's own intermediate,
+    made an output) and stays within the parity contract, also where a chunk of 7 splits a
+    ray's samples between calls."""
+    torch.manual_seed(0)
+    field = FastField(FastConfig(radius=1.5, resolutions=(8, 12), occupancy_resolution=8))
+    with torch.no_grad():
+        for p in field.parameters():
+            p.normal_(0.0, 0.5)
+    model, path = exported(tmp_path_factory, "fast_rays", "fast", field, scene_render_config(),
+                           {"test_psnr": None})
+    rng = np.random.default_rng(4)
+    counts = rng.integers(1, 40, 50)
+    points = rng.uniform(-1.5, 1.5, (int(counts.sum()), 3)).astype(np.float32)
+    directions = np.repeat(rng.normal(size=(50, 3)).astype(np.float32), counts, axis=0)
+    rgb, sigma = runtime.open_model(path).run(points, directions, chunk=chunk)
+    with torch.no_grad():
+        rgb_ref, sigma_ref = model.forward_raw(torch.from_numpy(points),
+                                               torch.from_numpy(directions))
+    np.testing.assert_allclose(rgb, rgb_ref.numpy(), atol=ATOL, rtol=RTOL)
+    np.testing.assert_allclose(sigma, sigma_ref.numpy(), atol=ATOL, rtol=RTOL)
+    if chunk == 7:
+        return
+    graph = onnx.load(path)
+    sines = [node for node in graph.graph.node if node.op_type == "Sin"]
+    assert len(sines) == 1
+    graph.graph.output.append(onnx.helper.make_tensor_value_info(sines[0].output[0],
+                                                                 onnx.TensorProto.FLOAT, None))
+    import onnxruntime as ort
+    session = ort.InferenceSession(graph.SerializeToString(), providers=["CPUExecutionProvider"])
+    encoded = session.run([sines[0].output[0]], {"points": points, "directions": directions})[0]
+    assert encoded.shape[0] == 50
+
+
 def test_lookup_3d_exports_the_grids_as_they_are_and_passes_the_check(tmp_path, capsys, battery):
     """`nerf-export --lookup 3d`: every level a 3D GridSample on the grid itself (what the
     browser can load when an atlas export's atlases would not fit), within the parity check

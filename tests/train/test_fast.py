@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from train.atlas import atlas_lookup, atlas_tiles, build_atlas, pair_atlas, tile_grid
 from train.data import load_scene
-from train.fast import FastConfig, FastField, render_rays
+from train.fast import FastConfig, FastField, direction_runs, render_rays
 from train.fit_scene import train_scene
 from train.grid_gradient import SCATTER_CELLS_PER_POINT, GridGradients, grid_view, stored_grid
 from train.presets import get_preset
@@ -465,3 +465,53 @@ def test_occupancy_update_never_empties_a_faint_field():
     with torch.no_grad():
         field.density_net[-1].bias[0] = 8.0  # now dense everywhere: σ ≫ 1
     assert field.update_occupancy(threshold=1.0, generator=g) == 1.0
+
+
+def test_direction_runs_mark_each_run_of_equal_rows():
+    d = torch.tensor([[1.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0]])
+    starts, ray = direction_runs(d)
+    assert starts.tolist() == [0, 2, 3] and ray.tolist() == [0, 0, 1, 2, 2, 2]
+    assert [t.tolist() for t in direction_runs(torch.ones(1, 3))] == [[0], [0]]
+    assert [t.numel() for t in direction_runs(torch.zeros(0, 3))] == [0, 0]
+    nan = torch.full((3, 3), float("nan"))  # never equal to itself: a run each
+    assert direction_runs(nan)[0].tolist() == [0, 1, 2]
+
+
+def ray_major_inputs(n_rays=60, seed=0):
+    """(points, directions) as renderers pass them: each ray's samples one after the other
+    (1 … 30 a ray), directions raw (not normalised), one ray's the same as another's."""
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.randint(1, 31, (n_rays,), generator=g)
+    ray_directions = torch.randn(n_rays, 3, generator=g) * (torch.rand(n_rays, 1, generator=g) + 0.2)
+    ray_directions[7] = ray_directions[3]  # a later ray looking the same way as an earlier one
+    directions = ray_directions.repeat_interleave(counts, 0)
+    points = torch.rand(directions.shape[0], 3, generator=g) * 1.6 - 0.8
+    return points, directions
+
+
+@pytest.mark.parametrize("order", ["ray-major", "shuffled"])
+def test_a_trained_model_encodes_a_direction_once_a_ray_with_the_per_sample_values(
+        order, monkeypatch):
+    """An evaluating field (a trained model's renders, the exported graph) runs the
+    direction's encoding and the colour MLP's first layer once a run of equal directions;
+    its colours are the per-sample formula's (training's) within float32 rounding, whatever
+    the order of the rows."""
+    torch.manual_seed(0)
+    field = atlas_field().eval()
+    with torch.no_grad():
+        for p in list(field.density_net.parameters()) + list(field.color_net.parameters()):
+            p.normal_(0.0, 0.5)
+    points, directions = ray_major_inputs()
+    if order == "shuffled":
+        shuffle = torch.randperm(points.shape[0], generator=torch.Generator().manual_seed(2))
+        points, directions = points[shuffle], directions[shuffle]
+    encode, rows = field._encode_directions, []
+    monkeypatch.setattr(field, "_encode_directions", lambda d: rows.append(d.shape[0]) or encode(d))
+    with torch.no_grad():
+        rgb, sigma = field.forward_raw(points, directions)
+        sigma_ref, geo, _ = field._density(field.normalise(points))
+        rgb_ref = torch.sigmoid(field.color_net(torch.cat((geo, encode(directions)), dim=-1)))
+    runs = 1 + int((directions[1:] != directions[:-1]).any(-1).sum())
+    assert rows[0] == runs and (runs == 60 if order == "ray-major" else runs > 0.9 * len(points))
+    torch.testing.assert_close(rgb, rgb_ref, atol=1e-5, rtol=1e-5)  # float32 rounding
+    assert torch.equal(sigma, sigma_ref)
