@@ -16,6 +16,10 @@ records every network call (the evaluated samples, in the pipeline's ray-major o
    to `--bins`; stable, so pixel order holds within a slice) and by z then y band: whether
    the lookups are bound by the grids' memory (then sorting by slice would pay) or by the
    work per point. The rounds alternate.
+4. **Against** (`--against OTHER.onnx`): all of the frame's calls replayed through this model
+   and through another export of the same checkpoint (an older exporter's graph), rounds
+   alternating: what a change of the graph buys on the frame's own samples, and how far the
+   two agree.
 
 Random points in the box (session 17's profile) defeat every cache; a frame's samples do not,
 so this is the profile that says what an exact frame costs.
@@ -115,6 +119,28 @@ def replay(model, points, directions, chunk: int = DEFAULT_CHUNK) -> float:
     return time.perf_counter() - start
 
 
+def replay_against(model, path: Path, other_path: Path, calls, points, directions,
+                   threads: int, rounds: int) -> None:
+    """Print the frame's replay through `model` and `other_path`, rounds alternating, and
+    their largest differences on the middle call."""
+    other = open_model(other_path, threads=threads)
+    middle = calls[len(calls) // 2]
+    ours, theirs = model.run_chunk(*middle), other.run_chunk(*middle)
+    difference = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(ours, theirs)]
+    times = {path: [], other_path: []}
+    for _ in range(rounds):
+        for name, m in ((other_path, other), (path, model)):
+            times[name].append(replay(m, points, directions))
+    rows = [[str(name)] + [f"{t:.2f}" for t in ts] + [f"{np.median(ts):.2f}"]
+            for name, ts in times.items()]
+    print(f"\nthe frame's {len(points):,} samples replayed through each model (s, rounds "
+          f"alternating); max |Δrgb| {difference[0]:.1e}, max |Δσ| {difference[1]:.1e} on "
+          f"{len(middle[0]):,} of them:")
+    print(table(["model"] + [f"round {k + 1}" for k in range(rounds)] + ["median"], rows))
+    print(f"median ratio {np.median(times[path]) / np.median(times[other_path]):.3f} "
+          f"({path.name} / {other_path.name})")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -130,6 +156,10 @@ def main() -> int:
                    help="rounds of the chunk replay (0: none)")
     p.add_argument("--threads", type=int, default=default_threads(),
                    help="onnxruntime threads")
+    p.add_argument("--against", type=Path, default=None,
+                   help="another export of the same checkpoint to replay the frame through")
+    p.add_argument("--against-rounds", type=int, default=4,
+                   help="rounds of the replay against --against, alternating")
     args = show_defaults(p).parse_args()
     if not args.model.is_file():
         print(f"skipping: {args.model} not found")
@@ -150,6 +180,9 @@ def main() -> int:
     print(table(["node", "% of kernel time"], nodes))
     points = np.concatenate([c[0] for c in calls])
     directions = np.concatenate([c[1] for c in calls])
+    if args.against is not None:
+        replay_against(model, args.model, args.against, calls, points, directions,
+                       args.threads, args.against_rounds)
     if args.chunks and args.chunk_rounds > 0:
         rows = [[f"{chunk:,}"] for chunk in args.chunks]
         for _ in range(args.chunk_rounds):

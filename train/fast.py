@@ -12,7 +12,7 @@ An occupancy grid (a [G, G, G] bitfield over the same box, a buffer of the modul
 in the checkpoint and the ONNX metadata) marks the cells that can hold density; samples in
 empty cells are skipped while training and rendering.
 
-Length (~470 lines): the field (grids, MLPs, occupancy, TV) and the packed renderer that
+Length (~490 lines): the field (grids, MLPs, occupancy, TV) and the packed renderer that
 training and evaluation share; the gradient of its training lookup is train/grid_gradient.py,
 the lookup of a trained model, through atlases, train/atlas.py.
 """
