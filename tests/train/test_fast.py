@@ -482,7 +482,8 @@ def ray_major_inputs(n_rays=60, seed=0):
     (1 … 30 a ray), directions raw (not normalised), one ray's the same as another's."""
     g = torch.Generator().manual_seed(seed)
     counts = torch.randint(1, 31, (n_rays,), generator=g)
-    ray_directions = torch.randn(n_rays, 3, generator=g) * (torch.rand(n_rays, 1, generator=g) + 0.2)
+    ray_directions = torch.randn(n_rays, 3, generator=g)
+    ray_directions *= torch.rand(n_rays, 1, generator=g) + 0.2  # raw lengths
     ray_directions[7] = ray_directions[3]  # a later ray looking the same way as an earlier one
     directions = ray_directions.repeat_interleave(counts, 0)
     points = torch.rand(directions.shape[0], 3, generator=g) * 1.6 - 0.8
@@ -506,7 +507,8 @@ def test_a_trained_model_encodes_a_direction_once_a_ray_with_the_per_sample_valu
         shuffle = torch.randperm(points.shape[0], generator=torch.Generator().manual_seed(2))
         points, directions = points[shuffle], directions[shuffle]
     encode, rows = field._encode_directions, []
-    monkeypatch.setattr(field, "_encode_directions", lambda d: rows.append(d.shape[0]) or encode(d))
+    monkeypatch.setattr(field, "_encode_directions",
+                        lambda d: rows.append(d.shape[0]) or encode(d))
     with torch.no_grad():
         rgb, sigma = field.forward_raw(points, directions)
         sigma_ref, geo, _ = field._density(field.normalise(points))
